@@ -1,0 +1,332 @@
+"""Every tunable number of rthcp, as typed dataclasses: the whole truth in one file.
+
+The YAML files in ``config/`` and the CLI flags are derived from these classes. Each
+class validates itself in ``__post_init__`` so an invalid value is refused where it is
+loaded, with the field and the value named.
+"""
+from __future__ import annotations
+
+import dataclasses
+import math
+import typing
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any
+
+import yaml
+
+
+class ConfigError(ValueError):
+    """A configuration value a user must fix; the message names the field and value."""
+
+
+def _require(ok: bool, name: str, value: Any, rule: str) -> None:
+    if not ok:
+        raise ConfigError(f"{name} = {value!r}: {rule}")
+
+
+def _positive(obj: Any, *names: str) -> None:
+    for name in names:
+        value = getattr(obj, name)
+        _require(isinstance(value, (int, float)) and math.isfinite(value) and value > 0,
+                 f"{type(obj).__name__}.{name}", value, "must be a finite number > 0")
+
+
+def _non_negative(obj: Any, *names: str) -> None:
+    for name in names:
+        value = getattr(obj, name)
+        _require(isinstance(value, (int, float)) and math.isfinite(value) and value >= 0,
+                 f"{type(obj).__name__}.{name}", value, "must be a finite number >= 0")
+
+
+@dataclass
+class FurutaParams:
+    """Physical parameters (SI) of the Qube-Servo-2-class Furuta pendulum (facts.md)."""
+
+    rotor_length_m: float = 0.085            # L_r
+    pendulum_length_m: float = 0.129         # L_p
+    rotor_mass_kg: float = 0.095             # m_r
+    pendulum_mass_kg: float = 0.024          # m_p
+    rotor_inertia_kgm2: float = 2.3060e-4    # J_1
+    pendulum_inertia_kgm2: float = 1.3313e-4  # J_2
+    motor_resistance_ohm: float = 8.4        # R_m
+    torque_constant_nm_per_a: float = 0.042  # k_t
+    back_emf_v_s_per_rad: float = 0.042      # k_m (0 disables back-EMF braking)
+    gravity_m_s2: float = 9.8                # g
+
+    def __post_init__(self) -> None:
+        _positive(self, "rotor_length_m", "pendulum_length_m", "rotor_mass_kg",
+                  "pendulum_mass_kg", "rotor_inertia_kgm2", "pendulum_inertia_kgm2",
+                  "motor_resistance_ohm", "torque_constant_nm_per_a")
+        _non_negative(self, "back_emf_v_s_per_rad", "gravity_m_s2")
+
+    def scaled(self, factors: dict[str, float]) -> "FurutaParams":
+        """A copy with some parameters multiplied by factors (the twin's parameter errors)."""
+        return dataclasses.replace(self, **{k: getattr(self, k) * v for k, v in factors.items()})
+
+
+@dataclass
+class TaskConfig:
+    """The swing-up task shared by the twin, the planner and the learner."""
+
+    period_s: float = 0.02           # control period dt (50 Hz)
+    episode_steps: int = 500         # 10 s episodes
+    max_voltage_v: float = 4.0       # V = max_voltage_v * a, a in [-1, 1]
+    reset_noise: float = 0.1         # initial state components uniform in +-reset_noise
+    rotor_limit_cos: float = -0.4    # terminate when cos(theta) < this (about +-113.6 deg)
+    success_return: float = 300.0    # the paper's threshold reward
+
+    def __post_init__(self) -> None:
+        _positive(self, "period_s", "episode_steps", "max_voltage_v")
+        _non_negative(self, "reset_noise")
+        _require(-1.0 < self.rotor_limit_cos < 1.0, "TaskConfig.rotor_limit_cos",
+                 self.rotor_limit_cos, "must lie in (-1, 1)")
+
+
+@dataclass
+class TwinConfig:
+    """The simulated twin: true dynamics plus the effects the analytic prior leaves out.
+
+    Defaults make the prior wrong the way the paper says the robot makes it wrong:
+    friction, encoder-cable spring and damping, actuator lag, parameter errors, and
+    quantised encoders with filtered velocities. Set a term to 0 to switch it off.
+    """
+
+    substeps: int = 10                       # internal integration at period_s / substeps
+    rotor_viscous_nms: float = 5.0e-4        # c_r
+    pendulum_viscous_nms: float = 5.0e-5     # c_p
+    rotor_coulomb_nm: float = 1.0e-3         # dry friction on the rotor joint
+    pendulum_coulomb_nm: float = 5.0e-5      # dry friction on the pendulum joint
+    cable_stiffness_nm_per_rad: float = 1.5e-3  # encoder cable pulls the rotor to centre
+    cable_damping_nms: float = 2.0e-4        # encoder cable damping on the rotor
+    actuator_lag_s: float = 0.005            # first-order lag of the motor voltage
+    param_errors: dict[str, float] = field(default_factory=lambda: {
+        "pendulum_mass_kg": 1.08, "rotor_inertia_kgm2": 1.12,
+        "pendulum_inertia_kgm2": 1.06, "motor_resistance_ohm": 1.05})
+    encoder_counts: int = 2048               # counts per revolution; 0 = exact angles
+    velocity_cutoff_rad_s: float = 50.0      # robot's velocity filter; 0 = true velocities
+    angle_noise_counts: float = 0.3          # Gaussian sensor noise (std, in counts)
+
+    def __post_init__(self) -> None:
+        _positive(self, "substeps")
+        _non_negative(self, "rotor_viscous_nms", "pendulum_viscous_nms", "rotor_coulomb_nm",
+                      "pendulum_coulomb_nm", "cable_stiffness_nm_per_rad", "cable_damping_nms",
+                      "actuator_lag_s", "encoder_counts", "velocity_cutoff_rad_s",
+                      "angle_noise_counts")
+        known = {f.name for f in dataclasses.fields(FurutaParams)}
+        for key, factor in self.param_errors.items():
+            _require(key in known, "TwinConfig.param_errors", key,
+                     f"unknown parameter; known: {sorted(known)}")
+            _require(isinstance(factor, (int, float)) and math.isfinite(factor) and factor > 0,
+                     f"TwinConfig.param_errors.{key}", factor, "must be a finite factor > 0")
+
+    @classmethod
+    def ideal(cls) -> "TwinConfig":
+        """The twin with every unmodeled effect off: it then matches the prior."""
+        return cls(rotor_viscous_nms=0.0, pendulum_viscous_nms=0.0, rotor_coulomb_nm=0.0,
+                   pendulum_coulomb_nm=0.0, cable_stiffness_nm_per_rad=0.0,
+                   cable_damping_nms=0.0, actuator_lag_s=0.0, param_errors={},
+                   encoder_counts=0, velocity_cutoff_rad_s=0.0, angle_noise_counts=0.0)
+
+
+@dataclass
+class ModelConfig:
+    """Dynamics model: analytic prior + residual MLP ("hybrid"), or a pure MLP ("mlp")."""
+
+    kind: str = "hybrid"                 # "hybrid" | "mlp"
+    hidden_units: int = 16
+    hidden_layers: int = 4
+    prior_substeps: int = 2              # semi-implicit Euler substeps of the prior per tick
+    learning_rate: float = 1e-3
+    batch_size: int = 256
+    fit_epochs: int = 30                 # passes over the real data per refit (capped below)
+    max_fit_steps: int = 2000            # gradient steps per refit, at most
+    rollout_steps: int = 3               # multi-step loss horizon during fitting
+    aphynity_lambda0: float = 1.0        # initial weight of the residual-norm penalty
+    aphynity_tau: float = 1.0            # lambda += tau * prediction loss, each step
+
+    def __post_init__(self) -> None:
+        _require(self.kind in ("hybrid", "mlp"), "ModelConfig.kind", self.kind,
+                 "must be 'hybrid' or 'mlp'")
+        _positive(self, "hidden_units", "hidden_layers", "prior_substeps", "learning_rate",
+                  "batch_size", "fit_epochs", "max_fit_steps", "rollout_steps")
+        _non_negative(self, "aphynity_lambda0", "aphynity_tau")
+
+
+@dataclass
+class TD3Config:
+    """TD3 actor-critic (Fujimoto et al.), the paper's settings."""
+
+    hidden_sizes: list[int] = field(default_factory=lambda: [400, 300])
+    actor_lr: float = 1e-3
+    critic_lr: float = 1e-3
+    gamma: float = 0.99
+    tau: float = 0.005
+    policy_noise: float = 0.2
+    noise_clip: float = 0.5
+    policy_delay: int = 2
+    batch_size: int = 256
+    exploration_noise_start: float = 0.5
+    exploration_noise_end: float = 0.1
+    exploration_decay_steps: int = 15000
+
+    def __post_init__(self) -> None:
+        _require(len(self.hidden_sizes) >= 1 and all(isinstance(h, int) and h > 0
+                                                     for h in self.hidden_sizes),
+                 "TD3Config.hidden_sizes", self.hidden_sizes, "must be a list of positive ints")
+        _positive(self, "actor_lr", "critic_lr", "tau", "policy_delay", "batch_size",
+                  "exploration_decay_steps")
+        _non_negative(self, "policy_noise", "noise_clip", "exploration_noise_start",
+                      "exploration_noise_end")
+        _require(0.0 <= self.gamma <= 1.0, "TD3Config.gamma", self.gamma, "must lie in [0, 1]")
+        _require(self.tau <= 1.0, "TD3Config.tau", self.tau, "must be <= 1")
+
+
+@dataclass
+class PlannerConfig:
+    """Hybrid CEM with d-step MPC: P samples, a share from pi, I iterations, horizon H^p."""
+
+    population: int = 500            # P
+    policy_samples: int = 50         # of P, rolled out with pi through the model
+    iterations: int = 3              # I
+    horizon: int = 5                 # H^p
+    elites: int = 50                 # best sequences refitting the sampling distribution
+    temperature: float = 0.5         # softmax weight of elites by return
+    init_std: float = 0.5            # sampling std of the first iteration (normalised action)
+    min_std: float = 0.05
+    policy_noise_std: float = 0.1    # noise on pi's actions in its share of the population
+    gamma: float = 0.99              # discount, and gamma^H on the terminal min(Q1, Q2)
+    warm_start: bool = True          # start from the previous plan's mean, shifted
+    dtype: str = "float32"           # "float32" | "bfloat16" (autocast for the networks)
+    threads: int = 1                 # torch intra-op threads while planning
+
+    def __post_init__(self) -> None:
+        _positive(self, "population", "iterations", "horizon", "elites", "temperature",
+                  "init_std", "threads")
+        _non_negative(self, "policy_samples", "min_std", "policy_noise_std")
+        _require(self.elites <= self.population, "PlannerConfig.elites", self.elites,
+                 f"must be <= population ({self.population})")
+        _require(self.policy_samples <= self.population, "PlannerConfig.policy_samples",
+                 self.policy_samples, f"must be <= population ({self.population})")
+        _require(0.0 <= self.gamma <= 1.0, "PlannerConfig.gamma", self.gamma,
+                 "must lie in [0, 1]")
+        _require(self.dtype in ("float32", "bfloat16"), "PlannerConfig.dtype", self.dtype,
+                 "must be 'float32' or 'bfloat16'")
+
+
+@dataclass
+class ScheduleConfig:
+    """RT-HCP learning schedule (paper Sec. IV-B), tuned for a 20k-step budget."""
+
+    total_steps: int = 20000
+    learning_starts: int = 1000          # TD3 updates begin once this many transitions exist
+    updates_per_step: int = 1            # TD3 updates on real data per environment step
+    model_fit_every: int = 1000          # N: refit the model every N steps
+    model_fit_first: int = 500           # first refit once this many transitions exist
+    imagination_every: int = 1000        # refine pi on imagined rollouts every this many steps
+    imagination_rollouts: int = 256      # start states drawn from real data
+    imagination_horizon: int = 10
+    imagination_updates: int = 500       # TD3 updates on imagined data per refinement
+    eval_every: int = 2500
+    eval_episodes: int = 5
+    final_eval_episodes: int = 10
+    checkpoint_every: int = 5000
+
+    def __post_init__(self) -> None:
+        _positive(self, "total_steps", "updates_per_step", "model_fit_every", "eval_every",
+                  "eval_episodes", "final_eval_episodes", "checkpoint_every",
+                  "imagination_every", "imagination_horizon")
+        _non_negative(self, "learning_starts", "model_fit_first", "imagination_rollouts",
+                      "imagination_updates")
+
+
+@dataclass
+class RunConfig:
+    """One training run: algorithm, delay handling and every section above."""
+
+    algorithm: str = "rthcp"             # "rthcp" | "td3"
+    seed: int = 0
+    delay_steps: int = 0                 # d = H_e; 0 = calibrate (H_e,min from measured T_i)
+    inference_jitter: bool = False       # draw each T_i from the measured distribution
+    torch_threads: int = 1
+    task: TaskConfig = field(default_factory=TaskConfig)
+    physics: FurutaParams = field(default_factory=FurutaParams)
+    twin: TwinConfig = field(default_factory=TwinConfig)
+    model: ModelConfig = field(default_factory=ModelConfig)
+    td3: TD3Config = field(default_factory=TD3Config)
+    planner: PlannerConfig = field(default_factory=PlannerConfig)
+    schedule: ScheduleConfig = field(default_factory=ScheduleConfig)
+
+    def __post_init__(self) -> None:
+        _require(self.algorithm in ("rthcp", "td3"), "RunConfig.algorithm", self.algorithm,
+                 "must be 'rthcp' or 'td3'")
+        _non_negative(self, "delay_steps", "seed")
+        _positive(self, "torch_threads")
+
+
+# --------------------------------------------------------------------------- loading
+
+def from_dict(cls: type, data: dict[str, Any], where: str = "") -> Any:
+    """Build dataclass ``cls`` from a plain mapping, refusing unknown keys and bad types."""
+    prefix = where or cls.__name__
+    if not isinstance(data, dict):
+        raise ConfigError(f"{prefix} = {data!r}: must be a mapping")
+    hints = typing.get_type_hints(cls)
+    names = {f.name for f in dataclasses.fields(cls)}
+    unknown = sorted(set(data) - names)
+    if unknown:
+        raise ConfigError(f"{prefix}: unknown key(s) {unknown}; known: {sorted(names)}")
+    kwargs = {key: _coerce(hints[key], value, f"{prefix}.{key}") for key, value in data.items()}
+    return cls(**kwargs)
+
+
+def _coerce(hint: Any, value: Any, name: str) -> Any:
+    if dataclasses.is_dataclass(hint):
+        return from_dict(hint, value, name)
+    origin = typing.get_origin(hint)
+    if origin is list:
+        if not isinstance(value, list):
+            raise ConfigError(f"{name} = {value!r}: must be a list")
+        (item,) = typing.get_args(hint)
+        return [_coerce(item, v, f"{name}[{i}]") for i, v in enumerate(value)]
+    if origin is dict:
+        if not isinstance(value, dict):
+            raise ConfigError(f"{name} = {value!r}: must be a mapping")
+        _, item = typing.get_args(hint)
+        return {k: _coerce(item, v, f"{name}.{k}") for k, v in value.items()}
+    if hint is bool:
+        if not isinstance(value, bool):
+            raise ConfigError(f"{name} = {value!r}: must be true or false")
+        return value
+    if hint is int:
+        if isinstance(value, bool) or not isinstance(value, int):
+            raise ConfigError(f"{name} = {value!r}: must be an integer")
+        return value
+    if hint is float:
+        if isinstance(value, bool) or not isinstance(value, (int, float)):
+            raise ConfigError(f"{name} = {value!r}: must be a number")
+        return float(value)
+    if hint is str:
+        if not isinstance(value, str):
+            raise ConfigError(f"{name} = {value!r}: must be a string")
+        return value
+    return value
+
+
+def to_dict(config: Any) -> dict[str, Any]:
+    """Plain nested dict of a config (for YAML, checkpoints and printing a run)."""
+    return dataclasses.asdict(config)
+
+
+def load_config(path: str | Path | None = None, cls: type = RunConfig) -> Any:
+    """Load a YAML file into ``cls`` (defaults for absent keys); None gives the defaults."""
+    if path is None:
+        return cls()
+    path = Path(path)
+    try:
+        data = yaml.safe_load(path.read_text()) or {}
+    except FileNotFoundError:
+        raise ConfigError(f"config file {str(path)!r}: not found") from None
+    except yaml.YAMLError as exc:
+        raise ConfigError(f"config file {str(path)!r}: not valid YAML ({exc})") from None
+    return from_dict(cls, data, cls.__name__)

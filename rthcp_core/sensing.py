@@ -1,0 +1,65 @@
+"""What the robot measures: quadrature encoder counts and the velocity filter.
+
+The robot has no velocity sensor: rates come from a discrete-time filter of the encoder
+angles. The twin and the serial bridge both use these classes, so the learner sees the
+same kind of signal in simulation and on the hardware.
+"""
+from __future__ import annotations
+
+import math
+
+import numpy as np
+
+
+class Encoder:
+    """Counts <-> radians for an encoder with ``counts_per_rev`` counts and a sign."""
+
+    def __init__(self, counts_per_rev: int = 2048, sign: int = 1):
+        if counts_per_rev <= 0:
+            raise ValueError(f"counts_per_rev = {counts_per_rev!r}: must be > 0")
+        if sign not in (1, -1):
+            raise ValueError(f"sign = {sign!r}: must be 1 or -1")
+        self.counts_per_rev = counts_per_rev
+        self.sign = sign
+        self.rad_per_count = 2.0 * math.pi / counts_per_rev
+
+    def to_radians(self, counts):
+        return self.sign * np.asarray(counts, dtype=float) * self.rad_per_count
+
+    def to_counts(self, radians):
+        """The count a real encoder would report for ``radians`` (rounded to the nearest)."""
+        return np.rint(self.sign * np.asarray(radians, dtype=float) / self.rad_per_count)
+
+    def quantise(self, radians):
+        return self.to_radians(self.to_counts(radians))
+
+
+class VelocityFilter:
+    """Finite difference of angles through a first-order low-pass (cutoff in rad/s).
+
+    v_k = a v_{k-1} + (1 - a) (q_k - q_{k-1}) / dt with a = exp(-cutoff * dt): the discrete
+    form of the derivative-plus-low-pass filter ``cutoff s / (s + cutoff)`` that Quanser-class
+    firmware applies to encoder angles. A cutoff of 0 means "plain finite difference".
+    """
+
+    def __init__(self, period_s: float, cutoff_rad_s: float, size: int = 2):
+        if period_s <= 0:
+            raise ValueError(f"period_s = {period_s!r}: must be > 0")
+        if cutoff_rad_s < 0:
+            raise ValueError(f"cutoff_rad_s = {cutoff_rad_s!r}: must be >= 0")
+        self.period_s = period_s
+        self.smoothing = math.exp(-cutoff_rad_s * period_s) if cutoff_rad_s > 0 else 0.0
+        self.size = size
+        self.reset(np.zeros(size))
+
+    def reset(self, angles, velocities=None) -> None:
+        self._last = np.array(angles, dtype=float)
+        self._velocity = np.zeros(self.size) if velocities is None \
+            else np.array(velocities, dtype=float)
+
+    def update(self, angles) -> np.ndarray:
+        angles = np.asarray(angles, dtype=float)
+        raw = (angles - self._last) / self.period_s
+        self._velocity = self.smoothing * self._velocity + (1.0 - self.smoothing) * raw
+        self._last = angles.copy()
+        return self._velocity.copy()
