@@ -49,24 +49,50 @@ def accelerations(alpha, theta_dot, alpha_dot, rotor_torque_nm, pendulum_torque_
     return theta_ddot, alpha_ddot
 
 
+def rk4_step(accel, theta, alpha, theta_dot, alpha_dot, h: float):
+    """One classical Runge-Kutta step of the mechanics.
+
+    ``accel(theta, alpha, theta_dot, alpha_dot) -> (theta_ddot, alpha_ddot)``. RK4 rather
+    than the reference's semi-implicit Euler: with an alpha-dependent mass matrix Euler is
+    not symplectic and bleeds a third of a large swing's energy in 5 s even at 500 Hz,
+    which would be an integrator artefact posing as physics (in the twin) or as model error
+    (in the prior). Works on Python floats, numpy arrays and torch tensors alike.
+    """
+    def shifted(k, scale):
+        return (theta + scale * k[0], alpha + scale * k[1],
+                theta_dot + scale * k[2], alpha_dot + scale * k[3])
+
+    k1 = (theta_dot, alpha_dot, *accel(theta, alpha, theta_dot, alpha_dot))
+    s2 = shifted(k1, 0.5 * h)
+    k2 = (s2[2], s2[3], *accel(*s2))
+    s3 = shifted(k2, 0.5 * h)
+    k3 = (s3[2], s3[3], *accel(*s3))
+    s4 = shifted(k3, h)
+    k4 = (s4[2], s4[3], *accel(*s4))
+    sixth = h / 6.0
+    return tuple(x + sixth * (a + 2 * b + 2 * c + d)
+                 for x, a, b, c, d in zip((theta, alpha, theta_dot, alpha_dot), k1, k2, k3, k4))
+
+
 def prior_step(state: torch.Tensor, voltage_v: torch.Tensor, p: FurutaParams, period_s: float,
                substeps: int = 1) -> torch.Tensor:
-    """The analytic prior: frictionless model, semi-implicit Euler over one control period.
+    """The analytic prior: the frictionless model, RK4 over one control period.
 
     ``state`` is (..., 4) and ``voltage_v`` (...,) or (..., 1); returns the next state (..., 4).
+    The voltage is held for the period (zero-order hold, as the motor driver does).
     """
     if voltage_v.dim() == state.dim():
         voltage_v = voltage_v[..., 0]
-    theta, alpha, theta_dot, alpha_dot = state.unbind(-1)
+
+    def accel(theta, alpha, theta_dot, alpha_dot):
+        return accelerations(alpha, theta_dot, alpha_dot, motor_torque(voltage_v, theta_dot, p),
+                             0.0, p)
+
+    components = state.unbind(-1)
     h = period_s / substeps
     for _ in range(substeps):
-        tau = motor_torque(voltage_v, theta_dot, p)
-        theta_ddot, alpha_ddot = accelerations(alpha, theta_dot, alpha_dot, tau, 0.0, p)
-        theta_dot = theta_dot + h * theta_ddot
-        alpha_dot = alpha_dot + h * alpha_ddot
-        theta = theta + h * theta_dot
-        alpha = alpha + h * alpha_dot
-    return torch.stack((theta, alpha, theta_dot, alpha_dot), dim=-1)
+        components = rk4_step(accel, *components, h)
+    return torch.stack(components, dim=-1)
 
 
 def mechanical_energy(state, p: FurutaParams):

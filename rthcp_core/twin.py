@@ -13,16 +13,11 @@ the prior leaves out, each a named term of ``TwinConfig`` that is off when set t
                       - pendulum_coulomb_nm * tanh(alpha_dot / COULOMB_SMOOTHING_RAD_S)
     lagged voltage  : first order, time constant actuator_lag_s, towards the command
 
-integrated with semi-implicit Euler (velocities first, then angles, as ``physics.prior_step``)
-at ``period_s / substeps``. The agent observes what the robot would: encoder-quantised,
+integrated with RK4 (``physics.rk4_step``, as the prior) at ``period_s / substeps``, the
+voltage held within each substep. The agent observes what the robot would: encoder-quantised,
 noisy angles and velocities from the robot's velocity filter. With ``TwinConfig.ideal()``
 every term is off and the observation is the exact state, so the twin then reproduces
-``physics.prior_step`` (the tests hold it to that).
-
-Semi-implicit Euler is not symplectic here (the mass matrix depends on alpha), so large
-frictionless swings lose energy at O(h): about a third over 5 s from alpha = 2.5 rad at the
-default 10 substeps, 4% at 100. The prior integrates the same way, so at equal substeps this
-is not a model error; it acts as a little extra damping in the "truth".
+``physics.prior_step`` at equal substeps (the tests hold it to that).
 """
 from __future__ import annotations
 
@@ -33,13 +28,13 @@ import numpy as np
 
 from rthcp_core import task as task_fn
 from rthcp_core.config import FurutaParams, RunConfig, TaskConfig, TwinConfig
-from rthcp_core.physics import accelerations, motor_torque
+from rthcp_core.physics import accelerations, motor_torque, rk4_step
 from rthcp_core.sensing import Encoder, VelocityFilter
 from rthcp_core.validation import InvalidInput, require_finite
 
 #: velocity scale (rad/s) of the smooth Coulomb sign tanh(v / eps). Smaller is closer to a
-#: true sign but stiffer: explicit Euler stays stable while h * F / eps / J_eff < 2, which at
-#: the default 2 ms substep and friction leaves a margin of about 10x for eps = 0.05.
+#: true sign but stiffer; at the default 2 ms substep and friction RK4 stays well inside its
+#: stability region for eps = 0.05.
 COULOMB_SMOOTHING_RAD_S = 0.05
 
 
@@ -136,9 +131,7 @@ class FurutaTwinEnv(gymnasium.Env):
         theta, alpha, theta_dot, alpha_dot = self._state
         voltage_v = self._voltage_v
         voltage_sum_v = 0.0
-        for _ in range(tw.substeps):
-            voltage_v = command_v + keep * (voltage_v - command_v)   # keep = 0: no lag
-            voltage_sum_v += voltage_v
+        def accel(theta, alpha, theta_dot, alpha_dot):
             rotor_nm = (motor_torque(voltage_v, theta_dot, p)
                         - tw.rotor_viscous_nms * theta_dot
                         - tw.rotor_coulomb_nm * math.tanh(theta_dot / COULOMB_SMOOTHING_RAD_S)
@@ -149,10 +142,13 @@ class FurutaTwinEnv(gymnasium.Env):
                            * math.tanh(alpha_dot / COULOMB_SMOOTHING_RAD_S))
             theta_ddot, alpha_ddot = accelerations(alpha, theta_dot, alpha_dot, rotor_nm,
                                                    pendulum_nm, p)
-            theta_dot += h * float(theta_ddot)
-            alpha_dot += h * float(alpha_ddot)
-            theta += h * theta_dot
-            alpha += h * alpha_dot
+            return float(theta_ddot), float(alpha_ddot)
+
+        for _ in range(tw.substeps):
+            voltage_v = command_v + keep * (voltage_v - command_v)   # keep = 0: no lag
+            voltage_sum_v += voltage_v
+            theta, alpha, theta_dot, alpha_dot = rk4_step(accel, theta, alpha, theta_dot,
+                                                          alpha_dot, h)
         self._state = [theta, alpha, theta_dot, alpha_dot]
         self._voltage_v = voltage_v
         self.applied_voltage_v = voltage_sum_v / tw.substeps

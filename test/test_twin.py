@@ -68,17 +68,15 @@ def _energy_drift(substeps: int, start: np.ndarray, seconds: float = 5.0) -> flo
 
 
 def test_frictionless_twin_conserves_energy():
-    """The equations conserve energy; the integrator does only to O(h) on large swings.
+    """A large frictionless swing with zero torque keeps its energy at the default 500 Hz.
 
-    Semi-implicit Euler in velocity form is not symplectic once the mass matrix depends on
-    alpha, so a large swing loses energy in proportion to the substep (measured: 37% over 5 s
-    at the default 10 substeps, 4% at 100). Hence 1000 substeps here for the 1% bound, and a
-    check that the drift falls with h as a first-order method's should.
+    The twin integrates with RK4, so the drift is O(h^4): well under 1% over 5 s at the
+    default 10 substeps, and it shrinks with the substep as a fourth-order method's should.
     """
     start = np.array([0.0, 2.5, 0.0, 0.0])
-    assert _energy_drift(1000, start) < 0.01
-    coarse, fine = _energy_drift(10, start, 1.0), _energy_drift(100, start, 1.0)
-    assert 5.0 < coarse / fine < 15.0
+    assert _energy_drift(TwinConfig().substeps, start) < 0.01
+    coarse, fine = _energy_drift(5, start, 1.0), _energy_drift(10, start, 1.0)
+    assert coarse / fine > 8.0      # fourth order: ~16x for half the step
 
 
 # --------------------------------------------------------------------- each effect is live
