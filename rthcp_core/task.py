@@ -18,7 +18,11 @@ _RATE_SCALES = (10.0, 20.0)
 
 
 def reward(state, action):
-    """r = exp(-0.5 c) in (0, 1] (facts.md); ``state`` (..., 4), ``action`` (...,)."""
+    """r = exp(-0.5 c) in (0, 1] (facts.md); ``state`` (..., 4), ``action`` (...,).
+
+    Everywhere in rthcp a transition (s_t, a_t, s_{t+1}) pays ``reward(s_{t+1}, a_t)``: the
+    state the action led to, which is what the robot can measure after the tick.
+    """
     xp = _ops(state)
     theta, alpha, theta_dot, alpha_dot = (state[..., i] for i in range(4))
     cost = ((1 + xp.cos(alpha)) ** 2 + xp.sin(alpha) ** 2 + 0.5 * (xp.cos(theta) - 1) ** 2
