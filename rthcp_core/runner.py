@@ -1,0 +1,127 @@
+"""The delay-MDP runner: twin + controller + ActionBuffer in virtual time.
+
+Time model (the same as on the robot): at tick k the bridge samples s_k and applies the
+action the buffer holds for tick k for one period. A decision taken from s_k cannot reach
+tick k, so it plans for ticks k+d ... k+d+H^p-1, using the d actions still pending for
+ticks k ... k+d-1 to predict s_{k+d}. One inference runs at a time: the next decision is
+taken at tick k+d, or later if this inference has not finished. With inference-time jitter,
+a plan that takes longer than d periods arrives late: the ticks it misses play the previous
+plan's tail, then the fallback (0 V), and its own actions for past ticks are dropped, exactly
+what the ROS executor does with the same ActionBuffer.
+"""
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass, field
+from typing import Callable, Protocol
+
+import numpy as np
+
+from rthcp_core.action_buffer import ActionBuffer
+from rthcp_core.validation import require_finite
+
+#: plan_id of the hold plan that covers the first d ticks of an episode (robot at rest, 0 V)
+HOLD_PLAN_ID = -1
+
+
+class Controller(Protocol):
+    """Something that turns (state, pending actions) into actions starting d ticks later."""
+
+    def decide(self, state: np.ndarray, pending: list[float], explore: bool) -> np.ndarray:
+        ...
+
+
+@dataclass
+class EpisodeResult:
+    episode_return: float
+    steps: int
+    terminated: bool
+    gaps: int
+    late_plans: int
+    decisions: int
+    states: np.ndarray            # (steps + 1, 4) measured states
+    actions: np.ndarray           # (steps,) executed normalised actions
+    rewards: np.ndarray           # (steps,)
+    inference_s: list = field(default_factory=list)
+
+
+class DelayMDPRunner:
+    """Runs episodes of the twin under d-step MPC, in virtual time."""
+
+    def __init__(self, env, controller: Controller, delay_steps: int, period_s: float,
+                 inference_time: Callable[[], float] | None = None,
+                 fallback_action: float = 0.0):
+        if delay_steps < 1:
+            raise ValueError(f"delay_steps = {delay_steps!r}: must be >= 1")
+        self.env = env
+        self.controller = controller
+        self.delay_steps = delay_steps
+        self.period_s = period_s
+        self.inference_time = inference_time
+        self.fallback_action = fallback_action
+
+    def _arrival_tick(self, decided_tick: int) -> int:
+        """First tick whose sample time is at or after the plan's completion."""
+        if self.inference_time is None:
+            return decided_tick + self.delay_steps    # always on time
+        t_i = float(self.inference_time())
+        return decided_tick + max(1, math.ceil(t_i / self.period_s - 1e-9))
+
+    def run_episode(self, explore: bool, seed: int | None = None,
+                    on_transition: Callable[..., None] | None = None,
+                    on_step: Callable[[], None] | None = None) -> EpisodeResult:
+        """One episode; ``on_transition(s, a, r, s', terminated)`` sees every real tick."""
+        d = self.delay_steps
+        obs, _ = self.env.reset(seed=seed)
+        buffer = ActionBuffer(fallback_action=self.fallback_action)
+        buffer.submit(HOLD_PLAN_ID, 0, [self.fallback_action] * d, current_tick=0)
+        states, actions, rewards = [np.asarray(obs, dtype=float)], [], []
+        in_flight: tuple[int, int, np.ndarray] | None = None   # (arrival, decided, actions)
+        next_decision = 0
+        decisions = 0
+        terminated = truncated = False
+        tick = 0
+        while not (terminated or truncated):
+            if in_flight is not None and in_flight[0] <= tick:
+                arrival, decided, plan = in_flight
+                buffer.submit(decided, decided + d, plan, current_tick=tick)
+                in_flight = None
+            if in_flight is None and tick >= next_decision:
+                state = states[-1]
+                plan = np.asarray(self.controller.decide(state, buffer.pending(tick, d),
+                                                         explore), dtype=float)
+                require_finite("plan actions", plan)
+                arrival = self._arrival_tick(tick)
+                decisions += 1
+                if arrival <= tick:
+                    buffer.submit(tick, tick + d, plan, current_tick=tick)
+                else:
+                    in_flight = (arrival, tick, plan)
+                next_decision = max(tick + d, arrival)
+            action, _ = buffer.pop(tick)
+            obs, reward, terminated, truncated, _ = self.env.step(np.array([action],
+                                                                  dtype=np.float32))
+            obs = np.asarray(obs, dtype=float)
+            if on_transition is not None:
+                on_transition(states[-1], action, float(reward), obs, bool(terminated))
+            states.append(obs)
+            actions.append(action)
+            rewards.append(float(reward))
+            tick += 1
+            if on_step is not None:
+                on_step()
+        stats = buffer.stats
+        return EpisodeResult(
+            episode_return=float(np.sum(rewards)), steps=tick, terminated=bool(terminated),
+            gaps=stats.gaps, late_plans=stats.late_plans, decisions=decisions,
+            states=np.asarray(states), actions=np.asarray(actions),
+            rewards=np.asarray(rewards))
+
+
+def empirical_inference_time(samples_s, rng: np.random.Generator) -> Callable[[], float]:
+    """Draw T_i from measured samples (with replacement): jitter as it was measured."""
+    samples = np.asarray(samples_s, dtype=float)
+    if samples.size == 0:
+        raise ValueError("inference-time samples: empty")
+    require_finite("inference-time samples", samples)
+    return lambda: float(samples[rng.integers(0, samples.size)])

@@ -1,0 +1,92 @@
+"""Delay-MDP runner: d-step bookkeeping, late plans and the hold plan, on the real twin."""
+import numpy as np
+import pytest
+
+from rthcp_core.config import TaskConfig, TwinConfig
+from rthcp_core.runner import DelayMDPRunner, empirical_inference_time
+from rthcp_core.twin import FurutaTwinEnv
+
+HORIZON = 5
+TASK = TaskConfig(episode_steps=60)
+
+
+class CodedController:
+    """Plans whose actions encode (decision number, index), and records what it was given."""
+
+    def __init__(self):
+        self.decisions = []        # (state, pending)
+
+    def decide(self, state, pending, explore):
+        n = len(self.decisions)
+        self.decisions.append((np.array(state), list(pending)))
+        return np.array([self.code(n, j) for j in range(HORIZON)])
+
+    @staticmethod
+    def code(n, j):
+        return round(0.01 * (n + 1) + 0.001 * j, 6)
+
+
+def _run(delay, inference_time=None):
+    env = FurutaTwinEnv(TASK, twin=TwinConfig.ideal())
+    controller = CodedController()
+    runner = DelayMDPRunner(env, controller, delay, TASK.period_s, inference_time)
+    result = runner.run_episode(explore=False, seed=0)
+    return controller, result
+
+
+@pytest.mark.parametrize("delay", [1, 2, 3])
+def test_plan_decided_at_k_starts_at_k_plus_d(delay):
+    controller, result = _run(delay)
+    executed = result.actions
+    # the first d ticks play the hold plan (0 V) while the first inference runs: no gap
+    np.testing.assert_array_equal(executed[:delay], 0.0)
+    assert result.gaps == 0
+    assert result.steps >= 30
+    assert result.decisions == len(controller.decisions) == -(-result.steps // delay)
+    for n in range(result.decisions):
+        k = n * delay                                   # decision n is taken at tick k
+        played = executed[k + delay:k + 2 * delay]
+        expected = [CodedController.code(n, j) for j in range(len(played))]
+        np.testing.assert_allclose(played, expected)
+        # the state it planned from is the one observed at tick k
+        np.testing.assert_array_equal(controller.decisions[n][0], result.states[k])
+
+
+@pytest.mark.parametrize("delay", [1, 2, 3])
+def test_pending_actions_are_exactly_the_ones_executed(delay):
+    controller, result = _run(delay)
+    for n, (_, pending) in enumerate(controller.decisions):
+        k = n * delay
+        assert len(pending) == delay
+        window = result.actions[k:k + delay]
+        np.testing.assert_allclose(pending[:len(window)], window)
+
+
+def test_late_plan_is_covered_by_the_previous_tail():
+    """Every other plan takes 3.5 periods with d = 2: the previous plan's tail fills in."""
+    times = iter([0.03, 0.07] * 100)
+    controller, result = _run(2, inference_time=lambda: next(times))
+    assert result.late_plans > 0
+    assert result.gaps == 0           # H^p = 5 > the 4 ticks a late plan can leave uncovered
+    # a late plan's actions for ticks already past were dropped, not shifted
+    for n in range(1, result.decisions):
+        assert controller.decisions[n][1]       # it always had pending actions
+
+
+def test_plan_later_than_its_predecessors_tail_plays_fallback_and_counts_gaps():
+    controller, result = _run(1, inference_time=lambda: 0.15)   # 7.5 periods, H^p = 5
+    assert result.gaps > 0
+    assert np.count_nonzero(result.actions == 0.0) >= result.gaps
+
+
+def test_empirical_inference_time_draws_measured_values():
+    rng = np.random.default_rng(0)
+    draw = empirical_inference_time([0.01, 0.02], rng)
+    assert {draw() for _ in range(50)} == {0.01, 0.02}
+    with pytest.raises(ValueError, match="empty"):
+        empirical_inference_time([], rng)
+
+
+def test_delay_below_one_refused():
+    with pytest.raises(ValueError, match="delay_steps = 0"):
+        DelayMDPRunner(None, CodedController(), 0, 0.02)
