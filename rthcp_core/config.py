@@ -142,7 +142,7 @@ class ModelConfig:
     fit_epochs: int = 30                 # passes over the real data per refit (capped below)
     max_fit_steps: int = 2000            # gradient steps per refit, at most
     rollout_steps: int = 3               # multi-step loss horizon during fitting
-    aphynity_lambda0: float = 1.0        # initial weight of the residual-norm penalty
+    aphynity_lambda0: float = 1.0        # initial lambda, the weight of the prediction loss
     aphynity_tau: float = 1.0            # lambda += tau * prediction loss, each step
 
     def __post_init__(self) -> None:
