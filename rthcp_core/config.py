@@ -241,6 +241,83 @@ class ScheduleConfig:
 
 
 @dataclass
+class SafetyConfig:
+    """Limits the bridge enforces on every backend (rthcp_core.safety is their one home)."""
+
+    max_voltage_v: float = 4.0               # |command| above this is over-voltage
+    over_voltage: str = "zero"               # "zero": refuse (0 V); "clamp": saturate at max
+    rotor_limit_rad: float = 1.9             # |theta| beyond this trips: 0 V, episode ends
+    rotor_rearm_rad: float = 1.5             # the trip clears once |theta| is back below this
+    rotor_velocity_limit_rad_s: float = 30.0     # |theta_dot| beyond this trips (swing-ups
+    pendulum_velocity_limit_rad_s: float = 50.0  # on the twin peak near 13 and 17 rad/s)
+    velocity_rearm_fraction: float = 0.5     # a velocity trip clears below this share of it
+    command_timeout_ticks: int = 2           # no command for more than this many ticks: 0 V
+    homing_max_voltage_v: float = 1.5        # the homing PD never asks for more than this
+    homing_kp_v_per_rad: float = 3.0         # homing PD gains (V = kp theta + kd theta_dot)
+    homing_kd_v_s_per_rad: float = 0.3
+    homing_tolerance_rad: float = 0.05       # rotor centred: |theta| below this ...
+    homing_rate_tolerance_rad_s: float = 0.2  # ... and |theta_dot| below this
+    settle_angle_rad: float = 0.05           # pendulum settled: |alpha mod 2 pi| below this
+    settle_rate_rad_s: float = 0.3           # ... and |alpha_dot| below this ...
+    settle_ticks: int = 25                   # ... for this many consecutive ticks
+    homing_timeout_s: float = 30.0           # give up (0 V, report) after this long
+
+    def __post_init__(self) -> None:
+        _positive(self, "max_voltage_v", "rotor_limit_rad", "rotor_rearm_rad",
+                  "rotor_velocity_limit_rad_s", "pendulum_velocity_limit_rad_s",
+                  "velocity_rearm_fraction", "command_timeout_ticks", "homing_max_voltage_v",
+                  "homing_tolerance_rad", "homing_rate_tolerance_rad_s", "settle_angle_rad",
+                  "settle_rate_rad_s", "settle_ticks", "homing_timeout_s")
+        _non_negative(self, "homing_kp_v_per_rad", "homing_kd_v_s_per_rad")
+        _require(self.over_voltage in ("zero", "clamp"), "SafetyConfig.over_voltage",
+                 self.over_voltage, "must be 'zero' or 'clamp'")
+        _require(self.rotor_rearm_rad < self.rotor_limit_rad, "SafetyConfig.rotor_rearm_rad",
+                 self.rotor_rearm_rad, f"must be < rotor_limit_rad ({self.rotor_limit_rad})")
+        _require(self.velocity_rearm_fraction < 1.0, "SafetyConfig.velocity_rearm_fraction",
+                 self.velocity_rearm_fraction, "must be < 1")
+        _require(self.homing_max_voltage_v <= self.max_voltage_v,
+                 "SafetyConfig.homing_max_voltage_v", self.homing_max_voltage_v,
+                 f"must be <= max_voltage_v ({self.max_voltage_v})")
+        _require(self.homing_tolerance_rad < self.rotor_rearm_rad,
+                 "SafetyConfig.homing_tolerance_rad", self.homing_tolerance_rad,
+                 f"must be < rotor_rearm_rad ({self.rotor_rearm_rad})")
+
+
+@dataclass
+class SerialConfig:
+    """The serial link to the pendulum's microcontroller (docs/protocol.md)."""
+
+    port: str = "/dev/ttyACM0"
+    baud: int = 115200                       # ignored by USB CDC; 1 kHz needs >= 460800
+    write_timeout_s: float = 0.05            # a blocked write counts as the port failing
+    handshake_timeout_s: float = 1.0         # Hello and Config must be answered within this
+    stall_timeout_s: float = 0.5             # no valid frame for this long is an outage
+    reconnect_backoff_s: float = 0.05        # first retry after an outage, doubled per failure
+    reconnect_backoff_max_s: float = 1.0
+    counts_per_rev: int = 2048               # both encoders
+    rotor_sign: int = 1                      # +1 / -1: counts -> theta
+    pendulum_sign: int = 1                   # +1 / -1: counts -> alpha
+    watchdog_ms: int = 100                   # firmware: no command for this long -> 0 V
+    period_s: float = 0.02                   # the device tick (velocity filter step)
+    velocity_cutoff_rad_s: float = 50.0      # the robot's velocity filter (as TwinConfig)
+
+    def __post_init__(self) -> None:
+        _require(isinstance(self.port, str) and self.port != "", "SerialConfig.port",
+                 self.port, "must be a non-empty device path")
+        _positive(self, "baud", "write_timeout_s", "handshake_timeout_s", "stall_timeout_s",
+                  "reconnect_backoff_s", "reconnect_backoff_max_s", "counts_per_rev",
+                  "watchdog_ms", "period_s")
+        _non_negative(self, "velocity_cutoff_rad_s")
+        for name in ("rotor_sign", "pendulum_sign"):
+            _require(getattr(self, name) in (1, -1), f"SerialConfig.{name}",
+                     getattr(self, name), "must be 1 or -1")
+        _require(self.counts_per_rev < 2 ** 32, "SerialConfig.counts_per_rev",
+                 self.counts_per_rev, "must fit in 32 bits")
+        _require(10 <= self.watchdog_ms <= 10000, "SerialConfig.watchdog_ms",
+                 self.watchdog_ms, "must lie in [10, 10000]")
+
+
+@dataclass
 class RunConfig:
     """One training run: algorithm, delay handling and every section above."""
 

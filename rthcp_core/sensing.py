@@ -48,6 +48,7 @@ class VelocityFilter:
         if cutoff_rad_s < 0:
             raise ValueError(f"cutoff_rad_s = {cutoff_rad_s!r}: must be >= 0")
         self.period_s = period_s
+        self.cutoff_rad_s = cutoff_rad_s
         self.smoothing = math.exp(-cutoff_rad_s * period_s) if cutoff_rad_s > 0 else 0.0
         self.size = size
         self.reset(np.zeros(size))
@@ -57,9 +58,15 @@ class VelocityFilter:
         self._velocity = np.zeros(self.size) if velocities is None \
             else np.array(velocities, dtype=float)
 
-    def update(self, angles) -> np.ndarray:
+    def update(self, angles, elapsed_s: float | None = None) -> np.ndarray:
+        """``elapsed_s``: measured time since the last update, when a tick was lost."""
         angles = np.asarray(angles, dtype=float)
-        raw = (angles - self._last) / self.period_s
-        self._velocity = self.smoothing * self._velocity + (1.0 - self.smoothing) * raw
+        dt = self.period_s if elapsed_s is None else elapsed_s
+        if dt <= 0:
+            raise ValueError(f"elapsed_s = {elapsed_s!r}: must be > 0")
+        smoothing = self.smoothing if elapsed_s is None or self.cutoff_rad_s == 0 \
+            else math.exp(-self.cutoff_rad_s * dt)
+        raw = (angles - self._last) / dt
+        self._velocity = smoothing * self._velocity + (1.0 - smoothing) * raw
         self._last = angles.copy()
         return self._velocity.copy()
