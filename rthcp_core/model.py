@@ -73,7 +73,7 @@ class DynamicsModel(nn.Module):
         return self.net(torch.cat((features(state), action.unsqueeze(-1)), dim=-1))
 
     def step(self, state: Tensor, action: Tensor) -> Tensor:
-        """Predict the state one control period ahead; state (..., 4), action (...,) in [-1, 1].
+        """Predict the state one control period ahead; float32 state (..., 4), action (...,).
 
         No input checks here: this is the planner's inner loop. Inputs are guarded where they
         enter the system (fit data, the ROS bridge, the twin).
@@ -187,11 +187,13 @@ def fit_model(model: DynamicsModel, states, actions, next_states, cfg: ModelConf
     Losses are in normalised units (errors divided by ``output_scale``). Runs
     min(cfg.max_fit_steps, cfg.fit_epochs passes) Adam steps of ``cfg.batch_size`` windows.
 
-    Speed: inside a rollout the prior's value is exact, but its gradient with respect to
-    the rolled-out state uses the prior's Jacobian at the recorded state (computed once per
-    fit). That differs from the exact gradient only to second order in the few-step
-    rollout's deviation from the data, and halves the fit time, which is otherwise spent
-    back-propagating through the prior's element-wise operations.
+    Speed: from the second rollout step on, the prior is taken to first order about the
+    recorded state, prior(s) ~ prior(s_data) + J(s_data) (s - s_data), with prior(s_data)
+    and its Jacobian J computed once per fit. A few-step rollout stays close to the data,
+    so this differs from the exact prior only to second order in that deviation, and it
+    keeps the prior's RK4 (a few hundred small element-wise operations, forward and
+    backward) out of the training loop: the fit then costs about what the pure MLP's does.
+    The model that is saved and planned with always uses the exact prior.
     """
     states = _as_float_tensor("states", states, (STATE_DIM,))
     n = states.shape[0]
@@ -202,6 +204,7 @@ def fit_model(model: DynamicsModel, states, actions, next_states, cfg: ModelConf
         raise InvalidInput(f"fit data: need N >= 2 rows and the same N everywhere; got "
                            f"states {n}, actions {actions.shape[0]}, "
                            f"next_states {next_states.shape[0]}")
+    cont = _continues(n, next_states, states, episode_id, episode_start)   # may refuse
     started = time.perf_counter()
     actions = actions.clamp(-1.0, 1.0)
     voltage_v = model.max_voltage_v * actions
@@ -211,7 +214,6 @@ def fit_model(model: DynamicsModel, states, actions, next_states, cfg: ModelConf
         base0 = model.base(states, voltage_v)          # first rollout step starts on data
 
     horizon = cfg.rollout_steps
-    cont = _continues(n, next_states, states, episode_id, episode_start)
     window = (torch.arange(n)[:, None] + torch.arange(horizon)).clamp_max(n - 1)   # (N, K)
     valid = torch.ones(n, horizon, dtype=torch.bool)
     if horizon > 1:
@@ -240,11 +242,9 @@ def fit_model(model: DynamicsModel, states, actions, next_states, cfg: ModelConf
                 base = base0[start]
             elif jacobian is None:
                 base = model.base(state, voltage_v[rows[:, k]])        # identity: cheap
-            else:
-                with torch.no_grad():
-                    base = model.base(state, voltage_v[rows[:, k]])
-                deviation = (state - state.detach()).unsqueeze(-1)     # zero value, grad path
-                base = base + (jacobian[rows[:, k]] @ deviation).squeeze(-1)
+            else:   # the prior to first order about the recorded state (see docstring)
+                deviation = (state - states[rows[:, k]]).unsqueeze(-1)
+                base = base0[rows[:, k]] + (jacobian[rows[:, k]] @ deviation).squeeze(-1)
             out = model.network_output(state, acts[:, k])
             state = base + out * scale
             predicted.append(state)

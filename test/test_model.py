@@ -201,9 +201,15 @@ def test_fit_refuses_mismatched_shapes():
         fit_model(model, _states(20), _actions(19), _states(20), ModelConfig())
     with pytest.raises(InvalidInput, match="states"):
         fit_model(model, _states(20)[:, :3], _actions(20), _states(20), ModelConfig())
+    before = {k: v.clone() for k, v in model.state_dict().items()}
     with pytest.raises(InvalidInput, match="episode_id"):
         fit_model(model, _states(20), _actions(20), _states(20), ModelConfig(),
                   episode_id=np.zeros(7))
+    with pytest.raises(InvalidInput, match="episode_start"):
+        fit_model(model, _states(20), _actions(20), _states(20), ModelConfig(),
+                  episode_start=np.zeros(21, dtype=bool))
+    for key, value in model.state_dict().items():
+        assert torch.equal(value, before[key]), f"{key} changed by a refused fit"
 
 
 def _chained_episodes(lengths, seed=0):
