@@ -1,0 +1,22 @@
+# bridge: ros2 run rthcp_ros bridge --ros-args --params-file config/bridge.yaml
+bridge:
+  ros__parameters:
+    backend: sim              # sim: the twin on a wall-clock 50 Hz timer | serial: the robot
+    run_config: ""            # RunConfig YAML shared by the nodes ("" = the defaults)
+    auto_reset: true          # start the next episode by itself when one ends
+    max_episodes: 0           # 0 = run until stopped
+    eval_every: 5             # every 5th episode is a noise-free evaluation episode
+    realtime_priority: 0      # SCHED_FIFO priority of the tick thread (needs CAP_SYS_NICE)
+    diagnostics_period_s: 1.0
+    seed: 0
+    task:
+      period_s: 0.02
+      episode_steps: 500
+      max_voltage_v: 4.0
+    safety:
+      max_voltage_v: 4.0      # |command| above this is refused (over_voltage: zero) or clamped
+      over_voltage: zero
+      rotor_limit_rad: 1.9    # beyond: 0 V and the episode terminates
+      command_timeout_ticks: 2  # no command for more than 2 ticks: 0 V
+    serial:
+      port: /dev/ttyACM0      # backend: serial only

@@ -1,0 +1,709 @@
+"""What the ROS nodes decide, without ROS: message checks, tick bookkeeping, node parameters.
+
+The nodes in ``rthcp_ros`` only move messages; every rule they apply lives here so a unit test
+reaches it without a DDS graph:
+
+* ``joint_state_sample`` turns the fields of a ``sensor_msgs/JointState`` into a state, refusing
+  wrong names, wrong lengths and non-finite values with the field named;
+* ``plan_points`` / ``check_plan`` are the two ends of ``/rthcp/plan`` (a
+  ``trajectory_msgs/JointTrajectory`` of voltages at ``time_from_start = (d + j) * dt``);
+* ``StampTicks`` maps a state's ``header.stamp`` back to the executor's tick counter, which is how
+  a plan (stamped with the state it was planned from) finds the ticks it is for;
+* ``TransitionBuilder`` cuts recorded joint states into transitions at the episode records, so no
+  transition is ever stitched across a reset;
+* the node parameter dataclasses and ``flatten`` / ``describe_fields`` back the parameter
+  declaration of every node (descriptions are the field comments of the dataclasses).
+"""
+from __future__ import annotations
+
+import dataclasses
+import inspect
+import io
+import math
+import tokenize
+import typing
+from collections import deque
+from dataclasses import dataclass, field
+from typing import Any, Iterable, Mapping, Sequence
+
+import numpy as np
+
+from rthcp_core import task as task_fn
+from rthcp_core.config import ConfigError, TaskConfig, _require
+from rthcp_core.validation import InvalidInput
+
+JOINT_NAMES = ("rotor", "pendulum")
+NS_PER_S = 1_000_000_000
+
+
+# --------------------------------------------------------------------------- joint states
+
+@dataclass(frozen=True)
+class JointSample:
+    """One validated JointState: s = (theta, alpha, theta_dot, alpha_dot) at ``stamp_ns``."""
+
+    stamp_ns: int
+    state: np.ndarray                 # [4] rad, rad, rad/s, rad/s
+    applied_voltage_v: float | None   # rotor effort: voltage applied during the previous tick
+
+
+def _field_array(field_name: str, values: Any, count: int, allow_empty: bool) -> np.ndarray:
+    try:
+        array = np.asarray(values, dtype=float).reshape(-1)
+    except (TypeError, ValueError):
+        raise InvalidInput(f"JointState.{field_name} = {values!r}: not numbers") from None
+    if allow_empty and array.size == 0:
+        return array
+    if array.size != count:
+        raise InvalidInput(f"JointState.{field_name} has {array.size} entries: expected {count} "
+                           f"(one per name)")
+    bad = np.flatnonzero(~np.isfinite(array))
+    if bad.size:
+        raise InvalidInput(f"JointState.{field_name}[{int(bad[0])}] = {float(array[bad[0]])!r}: "
+                           "must be finite")
+    return array
+
+
+def joint_state_sample(stamp_ns: int, names: Sequence[str], position: Any, velocity: Any,
+                       effort: Any = ()) -> JointSample:
+    """Validate a JointState's fields; names may come in any order, but exactly rotor, pendulum.
+
+    ``effort`` may be empty (a publisher that does not report voltages); then
+    ``applied_voltage_v`` is None and the learner cannot use the sample as an action.
+    """
+    names = [str(n) for n in names]
+    if sorted(names) != sorted(JOINT_NAMES):
+        raise InvalidInput(f"JointState.name = {names!r}: expected exactly {list(JOINT_NAMES)}")
+    if isinstance(stamp_ns, bool) or not isinstance(stamp_ns, (int, np.integer)) or stamp_ns <= 0:
+        raise InvalidInput(f"JointState.header.stamp = {stamp_ns!r} ns: must be a positive time")
+    pos = _field_array("position", position, 2, allow_empty=False)
+    vel = _field_array("velocity", velocity, 2, allow_empty=False)
+    eff = _field_array("effort", effort, 2, allow_empty=True)
+    order = [names.index(n) for n in JOINT_NAMES]
+    state = np.array([pos[order[0]], pos[order[1]], vel[order[0]], vel[order[1]]])
+    voltage = float(eff[order[0]]) if eff.size else None
+    return JointSample(int(stamp_ns), state, voltage)
+
+
+def joint_state_fields(state: Sequence[float], applied_voltage_v: float
+                       ) -> tuple[list[str], list[float], list[float], list[float]]:
+    """(name, position, velocity, effort) the bridge publishes for state s; pendulum effort 0."""
+    s = [float(x) for x in state]
+    return list(JOINT_NAMES), [s[0], s[1]], [s[2], s[3]], [float(applied_voltage_v), 0.0]
+
+
+def stamp_to_ns(sec: int, nanosec: int) -> int:
+    return int(sec) * NS_PER_S + int(nanosec)
+
+
+def ns_to_stamp(stamp_ns: int) -> tuple[int, int]:
+    sec, nanosec = divmod(int(stamp_ns), NS_PER_S)
+    return sec, nanosec
+
+
+# --------------------------------------------------------------------------- plans
+
+@dataclass(frozen=True)
+class CheckedPlan:
+    """A plan accepted by ``check_plan``: normalised actions for consecutive ticks."""
+
+    offset_ticks: int          # actions[0] is for tick (tick of header.stamp) + offset_ticks
+    actions: np.ndarray        # normalised, within [-1, 1]
+    clamped: int               # efforts that were outside +-max_voltage_v and were clamped
+
+
+def plan_points(actions: Sequence[float], delay_steps: int, period_s: float,
+                max_voltage_v: float) -> list[tuple[float, float]]:
+    """(time_from_start_s, effort_v) of each point of a plan decided at tick k.
+
+    actions[j] is for tick k + d + j, so it is due (d + j) * dt after the state's stamp.
+    """
+    values = np.asarray(actions, dtype=float).reshape(-1)
+    if values.size == 0:
+        raise InvalidInput("plan has no actions")
+    if not np.isfinite(values).all():
+        raise InvalidInput(f"plan actions contain non-finite values: {values.tolist()}")
+    if isinstance(delay_steps, bool) or not isinstance(delay_steps, int) or delay_steps < 0:
+        raise InvalidInput(f"delay_steps = {delay_steps!r}: must be an integer >= 0")
+    return [((delay_steps + j) * period_s, float(max_voltage_v * a))
+            for j, a in enumerate(values)]
+
+
+def check_plan(times_from_start_s: Sequence[float], efforts: Sequence[Sequence[float]],
+               period_s: float, max_voltage_v: float, out_of_bounds: str = "clamp"
+               ) -> CheckedPlan:
+    """Validate a received JointTrajectory (times of its points, their effort arrays).
+
+    Refused (InvalidInput): no points; an effort that is not exactly one finite value;
+    ``time_from_start`` negative, not increasing, off the tick grid or skipping a tick (the
+    buffer stores one action per consecutive tick). An effort beyond +-max_voltage_v is clamped
+    and counted, or refused when ``out_of_bounds == "refuse"``.
+    """
+    if out_of_bounds not in ("clamp", "refuse"):
+        raise InvalidInput(f"out_of_bounds = {out_of_bounds!r}: must be 'clamp' or 'refuse'")
+    times = [float(t) for t in times_from_start_s]
+    if len(times) == 0:
+        raise InvalidInput("plan has no points")
+    if len(efforts) != len(times):
+        raise InvalidInput(f"plan has {len(times)} times but {len(efforts)} efforts")
+    tolerance = 0.25 * period_s
+    ticks = []
+    for j, t in enumerate(times):
+        if not math.isfinite(t) or t < -tolerance:
+            raise InvalidInput(f"points[{j}].time_from_start = {t!r} s: must be finite and >= 0")
+        tick = round(t / period_s)
+        if abs(t - tick * period_s) > tolerance:
+            raise InvalidInput(f"points[{j}].time_from_start = {t!r} s: not on the "
+                               f"{period_s} s tick grid")
+        if j and t <= times[j - 1]:
+            raise InvalidInput(f"points[{j}].time_from_start = {t!r} s: not increasing "
+                               f"(points[{j - 1}] is at {times[j - 1]!r} s)")
+        if j and tick != ticks[-1] + 1:
+            raise InvalidInput(f"points[{j}].time_from_start = {t!r} s: skips ticks after "
+                               f"{times[j - 1]!r} s (points must be one period apart)")
+        ticks.append(tick)
+    volts = np.empty(len(times))
+    for j, effort in enumerate(efforts):
+        values = list(effort)
+        if len(values) != 1:
+            raise InvalidInput(f"points[{j}].effort has {len(values)} values: expected 1 (V)")
+        volts[j] = float(values[0])
+        if not math.isfinite(volts[j]):
+            raise InvalidInput(f"points[{j}].effort[0] = {float(volts[j])!r}: must be finite")
+    outside = np.abs(volts) > max_voltage_v
+    if outside.any():
+        j = int(np.flatnonzero(outside)[0])
+        if out_of_bounds == "refuse":
+            raise InvalidInput(f"points[{j}].effort[0] = {float(volts[j])!r} V: outside "
+                               f"+-{max_voltage_v} V")
+    actions = np.clip(volts / max_voltage_v, -1.0, 1.0)
+    return CheckedPlan(offset_ticks=int(ticks[0]), actions=actions,
+                       clamped=int(outside.sum()))
+
+
+class StampTicks:
+    """Recent state stamps -> the tick counter of this node, for plans stamped with a state.
+
+    Lookup is exact, or the nearest stamp within half a period (a stamp that went through a
+    float conversion); anything older than the history or unknown returns None.
+    """
+
+    def __init__(self, period_s: float, history: int = 512) -> None:
+        self.tolerance_ns = int(0.5 * period_s * NS_PER_S)
+        self._stamps: deque[int] = deque(maxlen=history)
+        self._ticks: dict[int, int] = {}
+
+    def record(self, stamp_ns: int, tick: int) -> None:
+        if len(self._stamps) == self._stamps.maxlen:
+            self._ticks.pop(self._stamps[0], None)
+        self._stamps.append(stamp_ns)
+        self._ticks[stamp_ns] = tick
+
+    def tick_of(self, stamp_ns: int) -> int | None:
+        tick = self._ticks.get(stamp_ns)
+        if tick is not None or not self._stamps:
+            return tick
+        if stamp_ns < self._stamps[0] - self.tolerance_ns:
+            return None
+        best = min(self._stamps, key=lambda s: abs(s - stamp_ns))
+        return self._ticks[best] if abs(best - stamp_ns) <= self.tolerance_ns else None
+
+
+class ExecutorLogic:
+    """The executor node without ROS: states tick an ActionBuffer, plans fill it.
+
+    ``on_state`` is called once per accepted joint state and returns the voltage to send
+    now; ``on_plan`` files a checked plan under the tick of the state it was planned from.
+    Gaps (fallback ticks) count once a planned action has played and while in an episode,
+    so start-up and homing are not gaps.
+    """
+
+    def __init__(self, period_s: float, max_voltage_v: float, fallback_voltage_v: float = 0.0,
+                 out_of_bounds: str = "clamp") -> None:
+        from rthcp_core.action_buffer import ActionBuffer
+        if not abs(fallback_voltage_v) <= max_voltage_v:
+            raise InvalidInput(f"fallback_voltage_v = {fallback_voltage_v!r}: must lie within "
+                               f"+-{max_voltage_v} V")
+        self.period_s = period_s
+        self.max_voltage_v = max_voltage_v
+        self.out_of_bounds = out_of_bounds
+        self.buffer = ActionBuffer(fallback_action=fallback_voltage_v / max_voltage_v)
+        self.stamps = StampTicks(period_s)
+        self.tick = -1                 # last tick popped
+        self.armed = False             # a planned action has played
+        self.in_episode = True         # until episode records say otherwise
+        self.gaps = 0
+        self.max_consecutive_gaps = 0
+        self._consecutive = 0
+        self.refused_plans = 0
+        self.unmatched_plans = 0       # stamp of no recent state
+        self.clamped_efforts = 0
+
+    def on_state(self, stamp_ns: int) -> tuple[float, bool]:
+        """(voltage for this tick, whether a plan supplied it); never waits."""
+        tick = self.tick + 1
+        action, from_plan = self.buffer.pop(tick)
+        self.tick = tick
+        self.stamps.record(stamp_ns, tick)
+        if from_plan:
+            self._consecutive = 0
+            self.armed = True
+        elif self.armed and self.in_episode:
+            self.gaps += 1
+            self._consecutive += 1
+            self.max_consecutive_gaps = max(self.max_consecutive_gaps, self._consecutive)
+        return action * self.max_voltage_v, from_plan
+
+    def on_plan(self, stamp_ns: int, times_from_start_s: Sequence[float],
+                efforts: Sequence[Sequence[float]]):
+        """Check and buffer a plan; returns the buffer's SubmitResult, or raises InvalidInput
+        (counted in ``refused_plans`` / ``unmatched_plans``) when it cannot be used."""
+        try:
+            plan = check_plan(times_from_start_s, efforts, self.period_s, self.max_voltage_v,
+                              self.out_of_bounds)
+        except InvalidInput:
+            self.refused_plans += 1
+            raise
+        decided = self.stamps.tick_of(stamp_ns)
+        if decided is None:
+            self.unmatched_plans += 1
+            raise InvalidInput(f"plan stamped {stamp_ns} ns matches no recent joint state")
+        self.clamped_efforts += plan.clamped
+        return self.buffer.submit(decided, decided + plan.offset_ticks, plan.actions,
+                                  current_tick=self.tick + 1)
+
+    @property
+    def consecutive_gaps(self) -> int:
+        return self._consecutive
+
+    def counters(self) -> dict[str, int]:
+        stats = self.buffer.stats
+        return {"ticks": self.tick + 1, "depth": self.buffer.depth(self.tick + 1),
+                "gaps": self.gaps, "max_consecutive_gaps": self.max_consecutive_gaps,
+                "fallback_ticks": stats.gaps, "played": stats.played_actions,
+                "plans_accepted": stats.accepted_plans, "plans_late": stats.late_plans,
+                "plans_superseded": stats.superseded_plans,
+                "plans_ignored": stats.ignored_plans, "plans_refused": self.refused_plans,
+                "plans_unmatched": self.unmatched_plans,
+                "efforts_clamped": self.clamped_efforts,
+                "actions_dropped_past": stats.dropped_past_actions}
+
+
+class DecisionSchedule:
+    """When the planner decides: every d ticks, one inference at a time.
+
+    ``on_state`` says whether the state of this tick starts a decision; a decision due while
+    the previous inference still runs is taken on the first tick after it finished (late).
+    """
+
+    def __init__(self, delay_steps: int) -> None:
+        if isinstance(delay_steps, bool) or not isinstance(delay_steps, int) or delay_steps < 1:
+            raise InvalidInput(f"delay_steps = {delay_steps!r}: must be an integer >= 1")
+        self.delay_steps = delay_steps
+        self.tick = -1
+        self.next_decision = 0
+        self.busy = False
+        self.decisions = 0
+        self.late = 0                  # decisions taken after their scheduled tick
+
+    def on_state(self, active: bool = True) -> bool:
+        self.tick += 1
+        if not active or self.busy or self.tick < self.next_decision:
+            return False
+        self.late += self.tick > self.next_decision
+        self.busy = True
+        self.decisions += 1
+        self.next_decision = self.tick + self.delay_steps
+        return True
+
+    def done(self) -> None:
+        """The inference in flight finished (published or failed)."""
+        self.busy = False
+
+
+# --------------------------------------------------------------------------- statistics
+
+class Rolling:
+    """The last ``window`` values of a measurement and their percentiles (for /diagnostics)."""
+
+    def __init__(self, window: int = 3000) -> None:
+        self._values: deque[float] = deque(maxlen=window)
+        self.count = 0
+
+    def add(self, value: float) -> None:
+        self._values.append(float(value))
+        self.count += 1
+
+    def percentile(self, q: float) -> float:
+        return float(np.percentile(self._values, q)) if self._values else math.nan
+
+    def max(self) -> float:
+        return max(self._values) if self._values else math.nan
+
+    def values(self) -> list[float]:
+        return list(self._values)
+
+
+class TickJitter:
+    """Tick period deviation |t_k - t_{k-1} - dt| of a periodic loop, in seconds."""
+
+    def __init__(self, period_s: float, window: int = 15000) -> None:
+        self.period_s = period_s
+        self.deviation_s = Rolling(window)
+        self.overruns = 0            # periods longer than 2 dt (a tick was effectively missed)
+        self._last: float | None = None
+
+    def tick(self, now_s: float) -> None:
+        if self._last is not None:
+            period = now_s - self._last
+            self.deviation_s.add(abs(period - self.period_s))
+            self.overruns += period > 2.0 * self.period_s
+        self._last = now_s
+
+    def reset_phase(self) -> None:
+        """Forget the last tick (after a deliberate pause, e.g. homing)."""
+        self._last = None
+
+
+def format_value(value: Any) -> str:
+    """A /diagnostics KeyValue string: ints plain, floats with 4 significant digits."""
+    if isinstance(value, bool):
+        return "true" if value else "false"
+    if isinstance(value, (int, np.integer)):
+        return str(int(value))
+    if isinstance(value, (float, np.floating)):
+        value = float(value)
+        if math.isnan(value):
+            return "nan"
+        if math.isinf(value):
+            return "inf" if value > 0 else "-inf"
+        return f"{value:.4g}"
+    return str(value)
+
+
+def diagnostic_values(values: Mapping[str, Any]) -> list[tuple[str, str]]:
+    return [(str(k), format_value(v)) for k, v in values.items()]
+
+
+# --------------------------------------------------------------------------- transitions
+
+@dataclass(frozen=True)
+class Transition:
+    state: np.ndarray
+    action: float                # normalised: applied voltage / max_voltage_v
+    reward: float
+    next_state: np.ndarray
+    terminated: bool
+    episode_id: int
+
+
+@dataclass
+class EpisodeData:
+    """One finished episode's transitions, as the learner feeds them to ``Learner.observe``."""
+
+    episode: int                 # the bridge's episode number
+    evaluation: bool
+    terminated: bool
+    transitions: list
+    episode_return: float
+    missing_ticks: int           # ticks expected from the records but not in the bag
+
+
+class TransitionBuilder:
+    """Joint states + episode records (any arrival order) -> transitions of whole episodes.
+
+    An episode is emitted once its end record is known and either every tick from its start
+    to its end stamp is present or a later state shows no more will come. Transitions join
+    consecutive ticks only (a stamp gap over 1.5 dt breaks the chain), take the action from
+    the next state's effort (the voltage really applied in between), and are never made
+    across an episode boundary; states outside every episode (homing) are dropped.
+    """
+
+    def __init__(self, task: TaskConfig) -> None:
+        self.task = task
+        self.max_gap_ns = int(1.5 * task.period_s * NS_PER_S)
+        self._samples: dict[int, JointSample] = {}
+        self._starts: dict[int, Any] = {}
+        self._ends: dict[int, Any] = {}
+        self._done: set[tuple[int, int]] = set()     # (episode, start stamp) emitted
+        self._newest_ns = 0
+        self._next_id = 0
+        self.dropped_samples = 0
+
+    def add_sample(self, sample: JointSample) -> None:
+        self._samples[sample.stamp_ns] = sample
+        self._newest_ns = max(self._newest_ns, sample.stamp_ns)
+
+    def add_event(self, event: Any) -> None:
+        """An ``rthcp_core.bag.EpisodeEvent`` (duplicates, e.g. latched re-deliveries, ignored)."""
+        book = self._starts if event.event == "start" else self._ends
+        book.setdefault(event.episode, event)
+
+    def pop_finished(self, final: bool = False) -> list[EpisodeData]:
+        """Episodes complete now; ``final`` (no more data will come) also emits partial ones."""
+        out: list[EpisodeData] = []
+        for number in sorted(self._ends):
+            start, end = self._starts.get(number), self._ends[number]
+            if start is None or start.stamp_ns > end.stamp_ns:
+                continue
+            key = (number, start.stamp_ns)
+            if key in self._done:
+                continue
+            stamps = sorted(s for s in self._samples if start.stamp_ns <= s <= end.stamp_ns)
+            expected = end.tick - start.tick + 1
+            if not (len(stamps) >= expected or self._newest_ns > end.stamp_ns or final):
+                continue
+            self._done.add(key)
+            out.append(self._episode(start, end, stamps, expected))
+        self._forget_old()
+        return out
+
+    def _episode(self, start, end, stamps: list[int], expected: int) -> EpisodeData:
+        episode_id = self._next_id
+        self._next_id += 1
+        transitions = []
+        for before, after in zip(stamps, stamps[1:]):
+            s0, s1 = self._samples[before], self._samples[after]
+            if after - before > self.max_gap_ns or s1.applied_voltage_v is None:
+                continue
+            action = float(np.clip(s1.applied_voltage_v / self.task.max_voltage_v, -1, 1))
+            reward = float(task_fn.reward(s1.state, action))
+            terminated = bool(end.terminated and after == end.stamp_ns)
+            transitions.append(Transition(s0.state, action, reward, s1.state, terminated,
+                                          episode_id))
+        return EpisodeData(episode=end.episode, evaluation=bool(start.evaluation),
+                           terminated=bool(end.terminated), transitions=transitions,
+                           episode_return=float(sum(t.reward for t in transitions)),
+                           missing_ticks=max(0, expected - len(stamps)))
+
+    def _forget_old(self) -> None:
+        """Drop samples no open episode can still claim (keeps memory bounded)."""
+        open_starts = [ev.stamp_ns for n, ev in self._starts.items()
+                       if (n, ev.stamp_ns) not in self._done]
+        horizon = min(open_starts) if open_starts else self._newest_ns + 1
+        old = [s for s in self._samples if s < horizon]
+        for stamp in old:
+            del self._samples[stamp]
+        self.dropped_samples += len(old)
+        for number in [n for n, ev in self._starts.items() if (n, ev.stamp_ns) in self._done]:
+            del self._starts[number]
+            self._ends.pop(number, None)
+
+
+# --------------------------------------------------------------------------- node parameters
+
+@dataclass
+class BridgeParams:
+    """The bridge node: the robot (or its twin) behind /furuta/joint_states and /furuta/command."""
+
+    backend: str = "sim"                 # "sim": the twin on a wall-clock timer; "serial": robot
+    run_config: str = ""                 # RunConfig YAML shared by the nodes ("" = defaults)
+    auto_reset: bool = True              # start the next episode by itself when one ends
+    max_episodes: int = 0                # stop publishing after this many episodes (0 = never)
+    eval_every: int = 5                  # every N-th episode is a noise-free evaluation (0 never)
+    realtime_priority: int = 0           # SCHED_FIFO priority of the tick thread (0 = normal)
+    diagnostics_period_s: float = 1.0    # /diagnostics publication period
+
+    def __post_init__(self) -> None:
+        _require(self.backend in ("sim", "serial"), "backend", self.backend,
+                 "must be 'sim' or 'serial'")
+        _require(self.max_episodes >= 0, "max_episodes", self.max_episodes, "must be >= 0")
+        _require(self.eval_every >= 0, "eval_every", self.eval_every, "must be >= 0")
+        _require(0 <= self.realtime_priority <= 99, "realtime_priority", self.realtime_priority,
+                 "must lie in [0, 99]")
+        _positive_param(self, "diagnostics_period_s")
+
+
+@dataclass
+class ExecutorParams:
+    """The executor node: plays one buffered action per joint state."""
+
+    run_config: str = ""                 # RunConfig YAML (task.period_s, task.max_voltage_v)
+    out_of_bounds: str = "clamp"         # plan efforts beyond V_max: "clamp" (count) | "refuse"
+    fallback_voltage_v: float = 0.0      # sent on a tick no plan covers (a gap)
+    diagnostics_period_s: float = 1.0    # /diagnostics publication period
+
+    def __post_init__(self) -> None:
+        _require(self.out_of_bounds in ("clamp", "refuse"), "out_of_bounds", self.out_of_bounds,
+                 "must be 'clamp' or 'refuse'")
+        _require(math.isfinite(self.fallback_voltage_v), "fallback_voltage_v",
+                 self.fallback_voltage_v, "must be finite")
+        _positive_param(self, "diagnostics_period_s")
+
+
+@dataclass
+class PlannerParams:
+    """The planner node: d-step MPC on every d-th joint state, one inference at a time."""
+
+    run_config: str = ""                 # RunConfig YAML (algorithm, d, planner, model, td3)
+    checkpoint: str = ""                 # start from these weights ("" = wait for /rthcp/checkpoint)
+    calibration_plans: int = 50          # plans timed at start-up when delay_steps is 0
+    explore_without_episode: bool = True  # before any episode record: training (noise on)
+    diagnostics_period_s: float = 1.0    # /diagnostics publication period
+
+    def __post_init__(self) -> None:
+        _require(self.calibration_plans >= 5, "calibration_plans", self.calibration_plans,
+                 "must be >= 5")
+        _positive_param(self, "diagnostics_period_s")
+
+
+@dataclass
+class RecorderParams:
+    """The recorder node: raw messages into a rosbag2 mcap bag."""
+
+    output: str = "runs/bags"            # parent directory; each run records output/<bag_name>
+    bag_name: str = ""                   # "" = rthcp_<YYYYmmdd_HHMMSS>
+    topics: list[str] = field(default_factory=lambda: [
+        "/furuta/joint_states", "/furuta/command", "/rthcp/plan", "/rthcp/episode",
+        "/rthcp/checkpoint", "/diagnostics"])  # topics recorded (known types only)
+    max_bag_duration_s: float = 30.0     # close a split after this long (0 = never)
+    split_on_episode: bool = True        # also close a split at every episode end
+    chunk_duration_s: float = 1.0        # a crash loses at most about this much data
+    diagnostics_period_s: float = 1.0    # /diagnostics publication period
+
+    def __post_init__(self) -> None:
+        _require(len(self.topics) > 0 and all(t.startswith("/") for t in self.topics),
+                 "topics", self.topics, "must be a non-empty list of absolute topic names")
+        _require(self.max_bag_duration_s >= 0, "max_bag_duration_s", self.max_bag_duration_s,
+                 "must be >= 0")
+        _positive_param(self, "chunk_duration_s", "diagnostics_period_s")
+        _require("/" not in self.bag_name, "bag_name", self.bag_name, "must be a plain name")
+
+
+@dataclass
+class LearnerParams:
+    """The learner node: bags in, checkpoints out."""
+
+    run_config: str = ""                 # RunConfig YAML (model, td3, schedule)
+    bag_dir: str = "runs/bags"           # a bag directory, or a directory of bag directories
+    checkpoint_dir: str = "runs/checkpoints"  # where checkpoints are written (atomically)
+    poll_period_s: float = 1.0           # how often the bag directory is scanned
+    stale_split_s: float = 10.0          # an unfinished split untouched this long counts (crash)
+    announce_period_s: float = 10.0      # at most one new checkpoint per this long
+    keep_checkpoints: int = 5            # older checkpoint files are deleted
+    nice: int = 10                       # added niceness: the planner and bridge come first
+    diagnostics_period_s: float = 1.0    # /diagnostics publication period
+
+    def __post_init__(self) -> None:
+        _positive_param(self, "poll_period_s", "stale_split_s", "announce_period_s",
+                        "diagnostics_period_s")
+        _require(self.keep_checkpoints >= 1, "keep_checkpoints", self.keep_checkpoints,
+                 "must be >= 1")
+        _require(0 <= self.nice <= 19, "nice", self.nice, "must lie in [0, 19]")
+        _require(bool(self.bag_dir), "bag_dir", self.bag_dir, "must name a directory")
+        _require(bool(self.checkpoint_dir), "checkpoint_dir", self.checkpoint_dir,
+                 "must name a directory")
+
+
+def _positive_param(obj: Any, *names: str) -> None:
+    for name in names:
+        value = getattr(obj, name)
+        _require(isinstance(value, (int, float)) and math.isfinite(value) and value > 0,
+                 name, value, "must be a finite number > 0")
+
+
+def describe_fields(cls: type) -> dict[str, str]:
+    """Field name -> its trailing ``# comment`` in the class source (the parameter description).
+
+    Fields without a comment get the type as description, so every parameter has one.
+    """
+    descriptions: dict[str, str] = {}
+    try:
+        source = inspect.getsource(cls)
+    except (OSError, TypeError):
+        source = ""
+    names = {f.name for f in dataclasses.fields(cls)}
+    line_names: dict[int, str] = {}
+    for number, line in enumerate(source.splitlines(), start=1):
+        head = line.strip().split(":", 1)[0]
+        if head in names and line.startswith("    ") and not line.startswith("     "):
+            line_names[number] = head
+    try:
+        for tok in tokenize.generate_tokens(io.StringIO(source).readline):
+            if tok.type == tokenize.COMMENT and tok.start[0] in line_names:
+                descriptions.setdefault(line_names[tok.start[0]], tok.string.lstrip("# ").strip())
+    except (tokenize.TokenError, IndentationError):
+        pass
+    hints = typing.get_type_hints(cls)
+    for f in dataclasses.fields(cls):
+        descriptions.setdefault(f.name, f"{f.name} ({getattr(hints[f.name], '__name__', hints[f.name])})")
+    return descriptions
+
+
+def flatten(config: Any, prefix: str = "") -> dict[str, tuple[Any, str]]:
+    """Dotted name -> (value, description) of every ROS-expressible field of a dataclass tree.
+
+    Mappings (e.g. ``twin.param_errors``) have no ROS parameter type and are left to the
+    ``run_config`` YAML file.
+    """
+    out: dict[str, tuple[Any, str]] = {}
+    descriptions = describe_fields(type(config))
+    for f in dataclasses.fields(config):
+        value = getattr(config, f.name)
+        name = f"{prefix}{f.name}"
+        if dataclasses.is_dataclass(value):
+            out.update(flatten(value, name + "."))
+        elif isinstance(value, dict):
+            continue
+        else:
+            out[name] = (value, descriptions[f.name])
+    return out
+
+
+def unflatten(values: Mapping[str, Any]) -> dict[str, Any]:
+    """Inverse of ``flatten`` for the values: {'task.period_s': x} -> {'task': {'period_s': x}}."""
+    nested: dict[str, Any] = {}
+    for name, value in values.items():
+        parts = name.split(".")
+        node = nested
+        for part in parts[:-1]:
+            node = node.setdefault(part, {})
+        node[parts[-1]] = value
+    return nested
+
+
+def merge(base: dict[str, Any], override: Mapping[str, Any]) -> dict[str, Any]:
+    """Recursive dict merge (override wins), for a RunConfig file + parameter overrides."""
+    out = dict(base)
+    for key, value in override.items():
+        if isinstance(value, Mapping) and isinstance(out.get(key), dict):
+            out[key] = merge(out[key], value)
+        else:
+            out[key] = value
+    return out
+
+
+def require_known(names: Iterable[str], known: Iterable[str]) -> None:
+    """Refuse a parameter the node does not declare (a typo would otherwise be ignored)."""
+    unknown = sorted(set(names) - set(known))
+    if unknown:
+        raise ConfigError(f"unknown parameter(s) {unknown}; this node declares "
+                          f"{sorted(known)}")
+
+
+# --------------------------------------------------------------------------- networks
+
+def networks_from_payload(payload: Mapping[str, Any]) -> tuple[Any, Any, dict]:
+    """(model, agent, meta) rebuilt from a learner checkpoint payload, for the planner.
+
+    The architecture comes from the payload's own config, so a planner started with other
+    sizes still loads what the learner trained. Raises InvalidInput / ConfigError on a
+    payload that does not fit.
+    """
+    from rthcp_core.config import RunConfig, from_dict
+    from rthcp_core.model import make_model
+    from rthcp_core.td3 import TD3Agent
+
+    for key in ("config", "model", "agent", "meta"):
+        if key not in payload:
+            raise InvalidInput(f"checkpoint payload lacks {key!r} (has {sorted(payload)})")
+    config = from_dict(RunConfig, dict(payload["config"]), "checkpoint config")
+    model = make_model(config.model, config.physics, config.task)
+    try:
+        model.load_state_dict(payload["model"])
+    except (RuntimeError, KeyError) as err:
+        raise InvalidInput(f"checkpoint model weights do not fit: {err}") from None
+    model.eval()
+    agent = TD3Agent(config.td3, config.seed)
+    agent.load_state_dict(payload["agent"])
+    return model, agent, dict(payload["meta"])

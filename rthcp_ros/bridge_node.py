@@ -1,0 +1,317 @@
+"""bridge: the pendulum (``backend: sim``, the twin; ``serial``, the robot) on the ROS graph.
+
+Every tick it reads one state, passes it through the rthcp_core SafetyLayer, publishes it on
+/furuta/joint_states (effort = the voltage held during the tick that just ended) and writes
+the voltage the safety layer allows. /furuta/command is written to the device on arrival (a
+command computed from state k is held from then until the next, the time model of the
+delay-MDP runner). Safety: clamp/refuse beyond V_max, rotor or velocity limit -> 0 V and the
+episode terminates, no command for more than ``safety.command_timeout_ticks`` -> 0 V.
+
+Ticks: ``sim`` steps the twin from a dedicated thread on a wall-clock schedule
+(time.monotonic, sleep until the next period; rclpy timers jitter by milliseconds under
+load); ``serial`` is paced by the device's stream. Episodes: published on /rthcp/episode;
+one ends on a safety trip, the task's termination, its step limit or a /furuta/reset call;
+the next starts after the reset (the twin restarts at rest; the robot runs HomingRoutine).
+"""
+from __future__ import annotations
+
+import json
+import os
+import sys
+import threading
+import time
+
+from rclpy.node import Node
+from sensor_msgs.msg import JointState
+from std_msgs.msg import Float64MultiArray, String
+from std_srvs.srv import Trigger
+
+from rthcp_core import task as task_fn
+from rthcp_core.bag import EpisodeEvent
+from rthcp_core.config import SafetyConfig, SerialConfig
+from rthcp_core.ros_logic import BridgeParams, Rolling, TickJitter, joint_state_fields, \
+    ns_to_stamp
+from rthcp_core.safety import HomingRoutine, SafetyLayer
+from rthcp_ros import common
+
+SUMMARY = "bridge: the Furuta pendulum (twin or robot) behind SafetyLayer, 50 Hz joint states."
+RUN_SECTIONS = ["seed", "task", "physics", "twin"]
+EXTRA_SECTIONS = {"safety": SafetyConfig, "serial": SerialConfig}
+
+
+class BridgeNode(Node):
+    def __init__(self) -> None:
+        super().__init__("bridge")
+        self.params, self.run, extras = common.declare_node_parameters(
+            self, BridgeParams, RUN_SECTIONS, EXTRA_SECTIONS)
+        self.safety_config: SafetyConfig = extras["safety"]
+        self.task = self.run.task
+        self.period_s = self.task.period_s
+        if self.safety_config.max_voltage_v < self.task.max_voltage_v:
+            self.get_logger().warning(
+                f"safety.max_voltage_v {self.safety_config.max_voltage_v} V is below "
+                f"task.max_voltage_v {self.task.max_voltage_v} V: larger commands are refused")
+        self.safety = SafetyLayer(self.safety_config)
+        self.homing = HomingRoutine(self.safety_config, self.period_s)
+        if self.params.backend == "sim":
+            from rthcp_core.backends import SimBackend
+            from rthcp_core.twin import make_env
+            self.backend = SimBackend(env=make_env(self.run), seed=self._episode_seed(0))
+        else:
+            from rthcp_core.backends import SerialBackend
+            self.backend = SerialBackend(extras["serial"], self.safety_config.max_voltage_v)
+        self.backend.open()   # raises DeviceError naming the port when it cannot
+
+        self._lock = threading.Lock()
+        self._stop = threading.Event()
+        self._device_tick = 0                  # seq of the newest sample
+        self._written_v = 0.0                  # voltage held by the device right now
+        self._previous_applied_v = 0.0         # serial: the device's report of the last tick
+        self.tick = 0                          # joint states published
+        self.episode = 0                       # current (or next) episode number
+        self.episodes_done = 0
+        # start (next sample begins an episode) | episode | reset | homing | idle
+        self.phase = "start" if self.params.backend == "sim" else "reset"
+        self.episode_tick = 0
+        self.episode_return = 0.0
+        self.last_return = float("nan")
+        self._start_stamp_ns = 0
+        self._reset_requested = False
+        self.commands_received = 0
+        self.commands_ignored = 0              # arrived outside an episode (homing, reset)
+        self.stale_ticks = 0                   # episode ticks stepped without a new command
+        self._fresh_command = False
+        self.read_timeouts = 0
+        self.jitter = TickJitter(self.period_s)
+        self.work_ms = Rolling()               # wake -> joint state published
+
+        self.state_pub = self.create_publisher(JointState, common.JOINT_STATES,
+                                               common.JOINT_STATES_QOS)
+        self.episode_pub = self.create_publisher(String, common.EPISODE, common.EPISODE_QOS)
+        self.create_subscription(Float64MultiArray, common.COMMAND, self.on_command,
+                                 common.COMMAND_QOS)
+        self.create_service(Trigger, common.RESET_SERVICE, self.on_reset)
+        self.diagnostics = common.Diagnostics(self, self.params.diagnostics_period_s,
+                                              self.collect)
+        sys.setswitchinterval(0.0005)   # the tick thread must get the GIL back quickly
+        self._thread = threading.Thread(target=self._loop, name="bridge-tick", daemon=True)
+        self._thread.start()
+        self.get_logger().info(f"bridge ready: backend {self.params.backend}, dt "
+                               f"{self.period_s} s, V_max {self.safety_config.max_voltage_v} V")
+
+    def _episode_seed(self, episode: int) -> int:
+        return self.run.seed * 100_003 + episode
+
+    # ---------------------------------------------------------------- callbacks
+
+    def on_command(self, msg: Float64MultiArray) -> None:
+        if len(msg.data) != 1:
+            self.get_logger().warning(f"refused command with {len(msg.data)} elements "
+                                      "(expected 1, volts)", throttle_duration_sec=1.0)
+            return
+        with self._lock:
+            self.commands_received += 1
+            if self.phase != "episode":
+                self.commands_ignored += 1
+                return
+            voltage_v, _ = self.safety.filter_command(float(msg.data[0]), self._device_tick)
+            self.backend.write(voltage_v)
+            self._written_v = voltage_v
+            self._fresh_command = True
+
+    def on_reset(self, request, response):
+        with self._lock:
+            self._reset_requested = True
+            phase, episode = self.phase, self.episode
+        response.success = True
+        response.message = (f"episode {episode} ends at the next tick, then reset"
+                            if phase == "episode" else f"reset requested (phase {phase})")
+        return response
+
+    # ---------------------------------------------------------------- tick thread
+
+    def _loop(self) -> None:
+        priority = self.params.realtime_priority
+        if priority:
+            try:
+                os.sched_setscheduler(0, os.SCHED_FIFO, os.sched_param(priority))
+            except (PermissionError, OSError) as err:
+                self.get_logger().warning(f"realtime_priority {priority}: not granted ({err})")
+        sim = self.params.backend == "sim"
+        next_s = time.monotonic()
+        try:
+            while not self._stop.is_set():
+                if sim:
+                    delay = next_s - time.monotonic()
+                    if delay > 0:
+                        time.sleep(delay)
+                    wake = time.monotonic()
+                    if wake - next_s > self.period_s:   # overrun: restart the schedule
+                        next_s = wake
+                    next_s += self.period_s
+                    self.jitter.tick(wake)
+                    self._tick_once(0.0, wake)
+                else:
+                    self._tick_once(0.1, None)
+        except Exception as err:  # noqa: BLE001 - the motor must see 0 V, then the node ends
+            self.get_logger().error(f"tick thread failed: {type(err).__name__}: {err}")
+            self._zero()
+            raise
+
+    def _tick_once(self, timeout_s: float, wake_s: float | None) -> None:
+        with self._lock:
+            if self.phase == "reset" or (self._reset_requested and self.phase == "idle"):
+                self._begin_reset()
+        sample = self.backend.read(timeout_s)
+        if sample is None:
+            self.read_timeouts += 1
+            return
+        stamp_ns = common.now_ns(self)
+        if wake_s is None:
+            self.jitter.tick(sample.host_time_s)
+        state = sample.state
+        with self._lock:
+            if self.params.backend == "sim":
+                applied_v = self._written_v
+            else:
+                applied_v, self._previous_applied_v = (self._previous_applied_v,
+                                                       sample.applied_voltage_v)
+            self._device_tick = sample.seq
+            if self.phase == "episode" and self.episode_tick >= 0:
+                self.stale_ticks += not self._fresh_command
+            self._fresh_command = False
+            trip = self.safety.check_state(sample.angles_rad, sample.velocities_rad_s)
+            events = self._advance_episode(state, applied_v, trip, stamp_ns)
+            if self.phase == "homing":
+                step = self.homing.step(sample.angles_rad, sample.velocities_rad_s)
+                self.safety.filter_command(step.voltage_v, sample.seq, homing=True)
+                if step.done:
+                    if not self.homing.succeeded:
+                        self.get_logger().warning(f"homing ended with {step.phase}")
+                    self.phase = "start"
+            voltage_v, _ = self.safety.output(sample.seq)
+            self.backend.write(voltage_v)
+            self._written_v = voltage_v
+        for event in events[:1 if events and events[0].event == "start" else 0]:
+            self._publish_event(event)
+        self._publish_state(stamp_ns, state, applied_v)
+        for event in events:
+            if event.event == "end":
+                self._publish_event(event)
+        if wake_s is not None:
+            self.work_ms.add((time.monotonic() - wake_s) * 1e3)
+
+    def _begin_reset(self) -> None:
+        """Lock held. Sim: the twin restarts at rest; robot: HomingRoutine first."""
+        self._reset_requested = False
+        self.safety.clear_command()
+        self.backend.write(0.0)
+        self._written_v = 0.0
+        if self.backend.reset(self._episode_seed(self.episode)):
+            self.phase = "start"
+        else:
+            self.homing.reset()
+            self.phase = "homing"
+
+    def _advance_episode(self, state, applied_v: float, trip: str | None,
+                         stamp_ns: int) -> list[EpisodeEvent]:
+        """Lock held. Episode bookkeeping for the sample about to be published."""
+        events: list[EpisodeEvent] = []
+        tick = self.tick
+        self.tick += 1
+        if self.phase == "start":
+            self.phase = "episode"
+            self.episode_tick = -1
+        if self.phase != "episode":
+            return events
+        self.episode_tick += 1
+        evaluation = self._is_evaluation(self.episode)
+        if self.episode_tick == 0:
+            self.episode_return = 0.0
+            self._start_stamp_ns = stamp_ns
+            events.append(EpisodeEvent("start", self.episode, tick, stamp_ns,
+                                       evaluation=evaluation))
+        else:
+            action = max(-1.0, min(1.0, applied_v / self.task.max_voltage_v))
+            self.episode_return += float(task_fn.reward(state, action))
+        terminated = trip is not None or bool(task_fn.terminated(state, self.task))
+        if terminated or self.episode_tick >= self.task.episode_steps or self._reset_requested:
+            events.append(EpisodeEvent("end", self.episode, tick, stamp_ns,
+                                       terminated=terminated, evaluation=evaluation))
+            self.last_return = self.episode_return
+            self.get_logger().info(
+                f"episode {self.episode} ({'eval' if evaluation else 'train'}) ended after "
+                f"{self.episode_tick} ticks: return {self.episode_return:.1f}"
+                + (f", terminated ({trip or 'rotor limit'})" if terminated else ""))
+            self.episode += 1
+            self.episodes_done += 1
+            more = self.params.max_episodes == 0 or self.episodes_done < self.params.max_episodes
+            if self._reset_requested or (self.params.auto_reset and more):
+                self.phase = "reset"
+            else:
+                self.phase = "idle"
+        return events
+
+    def _is_evaluation(self, episode: int) -> bool:
+        every = self.params.eval_every
+        return every > 0 and (episode + 1) % every == 0
+
+    def _publish_state(self, stamp_ns: int, state, applied_v: float) -> None:
+        msg = JointState()
+        msg.header.stamp.sec, msg.header.stamp.nanosec = ns_to_stamp(stamp_ns)
+        msg.name, msg.position, msg.velocity, msg.effort = joint_state_fields(state, applied_v)
+        self.state_pub.publish(msg)
+
+    def _publish_event(self, event: EpisodeEvent) -> None:
+        self.episode_pub.publish(String(data=event.to_json()))
+
+    def _zero(self) -> None:
+        try:
+            with self._lock:
+                self.backend.write(0.0)
+                self._written_v = 0.0
+        except Exception:  # noqa: BLE001 - best effort on a failing device
+            pass
+
+    # ---------------------------------------------------------------- reporting
+
+    def values(self) -> dict:
+        dev = self.jitter.deviation_s
+        values = {"backend": self.params.backend, "ticks": self.tick, "phase": self.phase,
+                  "episode": self.episode, "episodes_done": self.episodes_done,
+                  "last_return": self.last_return,
+                  "jitter_ms_p50": dev.percentile(50) * 1e3,
+                  "jitter_ms_p99": dev.percentile(99) * 1e3, "jitter_ms_max": dev.max() * 1e3,
+                  "overruns": self.jitter.overruns,
+                  "tick_work_ms_p99": self.work_ms.percentile(99),
+                  "commands_received": self.commands_received,
+                  "commands_ignored": self.commands_ignored,
+                  "stale_ticks": self.stale_ticks,
+                  "read_timeouts": self.read_timeouts,
+                  "safety_tripped": self.safety.tripped or "none"}
+        for name, count in sorted(self.safety.trips.items()):
+            values[f"trips_{name}"] = count
+        return values
+
+    def collect(self):
+        values = self.values()
+        if self.safety.tripped:
+            return common.Diagnostics.WARN, f"safety trip: {self.safety.tripped}", values
+        return common.Diagnostics.OK, f"{self.phase} {self.episode}", values
+
+    def close(self) -> None:
+        self._stop.set()
+        if self._thread.is_alive():
+            self._thread.join(timeout=1.0)
+        self.backend.close()   # 0 V first, then release
+        print("SUMMARY " + json.dumps({"node": "bridge", **self.values(),
+                                       "trips": dict(self.safety.trips)}), flush=True)
+
+
+def main(argv: list[str] | None = None) -> int:
+    return common.run_node("bridge", SUMMARY, BridgeParams, RUN_SECTIONS, BridgeNode, argv,
+                           extra_sections=EXTRA_SECTIONS)
+
+
+if __name__ == "__main__":
+    sys.exit(main())

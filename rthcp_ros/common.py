@@ -1,0 +1,229 @@
+"""What every rthcp node shares: QoS per topic, parameter declaration, diagnostics, main().
+
+Parameters: each node declares the fields of its ``rthcp_core.ros_logic.<Node>Params``
+dataclass and the RunConfig sections it uses as dotted names (``task.max_voltage_v``), with
+the dataclass field comments as descriptions. ``run_config`` names a RunConfig YAML shared
+by the nodes; its values become the defaults that ``--params-file`` / ``-p`` override. An
+invalid or unknown parameter makes the node exit (status 2) with the parameter and value.
+"""
+from __future__ import annotations
+
+import dataclasses
+import signal
+import sys
+import time
+from typing import Any, Callable, Mapping, Sequence
+
+import rclpy
+from diagnostic_msgs.msg import DiagnosticArray, DiagnosticStatus, KeyValue
+from rcl_interfaces.msg import ParameterDescriptor
+from rclpy.executors import ExternalShutdownException, MultiThreadedExecutor, \
+    SingleThreadedExecutor
+from rclpy.node import Node
+from rclpy.signals import SignalHandlerOptions
+from rclpy.qos import DurabilityPolicy, HistoryPolicy, QoSProfile, ReliabilityPolicy
+
+from rthcp_core.config import ConfigError, RunConfig, from_dict, load_config
+from rthcp_core.ros_logic import describe_fields, diagnostic_values, flatten, merge, \
+    require_known, unflatten
+
+# ---------------------------------------------------------------------------- topics and QoS
+
+JOINT_STATES = "/furuta/joint_states"
+COMMAND = "/furuta/command"
+PLAN = "/rthcp/plan"
+EPISODE = "/rthcp/episode"
+CHECKPOINT = "/rthcp/checkpoint"
+DIAGNOSTICS = "/diagnostics"
+RESET_SERVICE = "/furuta/reset"
+
+
+def _qos(depth: int, latched: bool = False) -> QoSProfile:
+    return QoSProfile(history=HistoryPolicy.KEEP_LAST, depth=depth,
+                      reliability=ReliabilityPolicy.RELIABLE,
+                      durability=(DurabilityPolicy.TRANSIENT_LOCAL if latched
+                                  else DurabilityPolicy.VOLATILE))
+
+
+#: reliable, volatile: on loopback every state must arrive (recorded = published); depth 50
+#: (1 s) so a subscriber stalled for a moment (the recorder flushing) catches up, not drops.
+JOINT_STATES_QOS = _qos(50)
+#: reliable, depth 10: only the newest command matters to the bridge, but none is lost.
+COMMAND_QOS = _qos(10)
+#: reliable, depth 10: a plan is small and each one must reach the executor.
+PLAN_QOS = _qos(10)
+#: reliable, transient_local, depth 20: a node (recorder, learner) that joins late still gets
+#: the latest boundaries; consumers ignore duplicates.
+EPISODE_QOS = _qos(20, latched=True)
+#: reliable, transient_local, depth 1: a restarted planner gets the newest weights at once.
+CHECKPOINT_QOS = _qos(1, latched=True)
+#: reliable, volatile, depth 10: the /diagnostics convention.
+DIAGNOSTICS_QOS = _qos(10)
+
+QOS_BY_TOPIC = {JOINT_STATES: JOINT_STATES_QOS, COMMAND: COMMAND_QOS, PLAN: PLAN_QOS,
+                EPISODE: EPISODE_QOS, CHECKPOINT: CHECKPOINT_QOS, DIAGNOSTICS: DIAGNOSTICS_QOS}
+
+#: parameters every rclpy node has; never "unknown"
+_BUILTIN_PARAMETERS = {"use_sim_time", "start_type_description_service"}
+
+
+# ---------------------------------------------------------------------------- parameters
+
+def _ros_value(value: Any) -> Any:
+    """A parameter value as rclpy returns it -> plain Python (arrays become lists)."""
+    if isinstance(value, (str, bool, int, float)) or value is None:
+        return value
+    return list(value)
+
+
+def declare_dataclass(node: Node, defaults: Any, prefix: str = "") -> dict[str, Any]:
+    """Declare every field of a dataclass instance (dotted names for nested ones); return
+    the values the node was given, as a nested dict ready for ``from_dict``."""
+    values: dict[str, Any] = {}
+    for name, (default, description) in flatten(defaults).items():
+        full = prefix + name
+        descriptor = ParameterDescriptor(name=full, description=description,
+                                         dynamic_typing=True)
+        value = node.declare_parameter(full, default, descriptor).value
+        values[name] = _ros_value(value)
+    return unflatten(values)
+
+
+def declare_node_parameters(node: Node, params_cls: type, run_sections: Sequence[str] = (),
+                            extra_sections: Mapping[str, type] | None = None
+                            ) -> tuple[Any, RunConfig, dict[str, Any]]:
+    """Declare and read the node's parameters; ConfigError names any bad one.
+
+    ``run_sections`` are the RunConfig fields the node exposes as parameters (top-level
+    scalars like ``seed`` or whole sections like ``task``); ``extra_sections`` are further
+    config dataclasses (``safety`` -> SafetyConfig) returned built in the third value.
+    """
+    node_values = declare_dataclass(node, params_cls())
+    params = from_dict(params_cls, node_values, params_cls.__name__)
+    base = load_config(params.run_config or None)
+    exposed = {}
+    known = set(flatten(params_cls()))
+    for section in run_sections:
+        value = getattr(base, section)
+        if dataclasses.is_dataclass(value):
+            exposed[section] = declare_dataclass(node, value, section + ".")
+            known.update(section + "." + n for n in flatten(value))
+        else:
+            description = describe_fields(RunConfig).get(section, section)
+            descriptor = ParameterDescriptor(name=section, description=description,
+                                             dynamic_typing=True)
+            exposed[section] = _ros_value(node.declare_parameter(section, value,
+                                                                 descriptor).value)
+            known.add(section)
+    extras = {}
+    for section, cls in (extra_sections or {}).items():
+        values = declare_dataclass(node, cls(), section + ".")
+        known.update(section + "." + n for n in flatten(cls()))
+        extras[section] = from_dict(cls, values, cls.__name__)
+    given = set(getattr(node, "_parameter_overrides", {}) or {}) - _BUILTIN_PARAMETERS
+    require_known(given, known)
+    run = from_dict(RunConfig, merge(dataclasses.asdict(base), exposed), "RunConfig")
+    return params, run, extras
+
+
+# ---------------------------------------------------------------------------- diagnostics
+
+class Diagnostics:
+    """Publishes one DiagnosticStatus named ``<node>: <what>`` at a fixed period."""
+
+    OK, WARN, ERROR = DiagnosticStatus.OK, DiagnosticStatus.WARN, DiagnosticStatus.ERROR
+
+    def __init__(self, node: Node, period_s: float,
+                 collect: Callable[[], tuple[int, str, Mapping[str, Any]]]) -> None:
+        self.node = node
+        self.collect = collect
+        self.publisher = node.create_publisher(DiagnosticArray, DIAGNOSTICS, DIAGNOSTICS_QOS)
+        self.timer = node.create_timer(period_s, self.publish)
+
+    def publish(self) -> None:
+        level, message, values = self.collect()
+        status = DiagnosticStatus(level=bytes([level]) if isinstance(level, int) else level,
+                                  name=f"rthcp/{self.node.get_name()}", message=message,
+                                  hardware_id="furuta")
+        status.values = [KeyValue(key=k, value=v) for k, v in diagnostic_values(values)]
+        array = DiagnosticArray(status=[status])
+        array.header.stamp = self.node.get_clock().now().to_msg()
+        self.publisher.publish(array)
+
+
+def now_ns(node: Node) -> int:
+    return node.get_clock().now().nanoseconds
+
+
+# ---------------------------------------------------------------------------- main
+
+def _help_text(prog: str, summary: str, params_cls: type, run_sections: Sequence[str],
+               extra_sections: Mapping[str, type]) -> str:
+    lines = [f"usage: ros2 run rthcp_ros {prog} --ros-args --params-file config/{prog}.yaml "
+             "[-p name:=value ...]", "", summary, "", "parameters:"]
+    for name, (default, description) in flatten(params_cls()).items():
+        lines.append(f"  {name} (default {default!r}): {description}")
+    base = RunConfig()
+    for section in run_sections:
+        value = getattr(base, section)
+        if dataclasses.is_dataclass(value):
+            for name, (default, description) in flatten(value).items():
+                lines.append(f"  {section}.{name} (default {default!r}): {description}")
+        else:
+            lines.append(f"  {section} (default {value!r}): "
+                         f"{describe_fields(RunConfig).get(section, section)}")
+    for section, cls in extra_sections.items():
+        for name, (default, description) in flatten(cls()).items():
+            lines.append(f"  {section}.{name} (default {default!r}): {description}")
+    return "\n".join(lines)
+
+
+def _interrupt(signum, frame) -> None:
+    raise KeyboardInterrupt
+
+
+def run_node(prog: str, summary: str, params_cls: type, run_sections: Sequence[str],
+             factory: Callable[[], Node], argv: list[str] | None = None,
+             threads: int = 1, extra_sections: Mapping[str, type] | None = None) -> int:
+    """rclpy init, build the node, spin until Ctrl-C / SIGTERM, clean up; returns the status.
+
+    ``--help`` (before ``--ros-args``) lists the parameters and exits without ROS.
+    """
+    argv = list(sys.argv if argv is None else argv)
+    own = argv[1:argv.index("--ros-args")] if "--ros-args" in argv else argv[1:]
+    if "-h" in own or "--help" in own:
+        print(_help_text(prog, summary, params_cls, run_sections, extra_sections or {}))
+        return 0
+    # Our own SIGINT/SIGTERM handling: the node's threads are stopped (and the motor zeroed)
+    # before the context goes away, instead of rclpy invalidating it under them.
+    rclpy.init(args=argv, signal_handler_options=SignalHandlerOptions.NO)
+    signal.signal(signal.SIGTERM, _interrupt)
+    signal.signal(signal.SIGINT, _interrupt)
+    node = None
+    status = 0
+    try:
+        node = factory()
+        executor = (SingleThreadedExecutor() if threads <= 1
+                    else MultiThreadedExecutor(num_threads=threads))
+        executor.add_node(node)
+        executor.spin()
+    except ConfigError as err:
+        print(f"{prog}: invalid parameter: {err}", file=sys.stderr, flush=True)
+        status = 2
+    except (KeyboardInterrupt, ExternalShutdownException):
+        pass
+    finally:
+        signal.signal(signal.SIGINT, signal.SIG_IGN)   # a second Ctrl-C must not cut cleanup
+        signal.signal(signal.SIGTERM, signal.SIG_IGN)
+        if node is not None:
+            close = getattr(node, "close", None)
+            if close is not None:
+                close()
+            node.destroy_node()
+        if rclpy.ok():
+            rclpy.try_shutdown()
+    return status
+
+
+def monotonic_ns() -> int:
+    return time.monotonic_ns()

@@ -1,0 +1,124 @@
+"""executor: plays one buffered action per joint state; never waits for the planner.
+
+Subscribes /furuta/joint_states (the clock: one tick per accepted state) and /rthcp/plan;
+publishes /furuta/command (std_msgs/Float64MultiArray, one element, volts). A plan is
+stamped with the state it was planned from; that stamp names the executor's tick k and the
+points' time_from_start = (d + j) dt the ticks k + d + j it fills in the rthcp_core
+ActionBuffer. A tick no plan covers plays the fallback (0 V) and counts a gap; gaps are
+counted inside episodes once a planned action has played (start-up and homing are not gaps).
+"""
+from __future__ import annotations
+
+import json
+import sys
+
+from rclpy.node import Node
+from sensor_msgs.msg import JointState
+from std_msgs.msg import Float64MultiArray, String
+from trajectory_msgs.msg import JointTrajectory
+
+from rthcp_core.bag import EpisodeEvent
+from rthcp_core.config import ConfigError
+from rthcp_core.ros_logic import ExecutorLogic, ExecutorParams, Rolling, joint_state_sample, \
+    stamp_to_ns
+from rthcp_core.validation import InvalidInput
+from rthcp_ros import common
+
+SUMMARY = "executor: one buffered action per joint state (ActionBuffer), 0 V on a gap."
+
+
+class ExecutorNode(Node):
+    def __init__(self) -> None:
+        super().__init__("executor")
+        self.params, self.run, _ = common.declare_node_parameters(self, ExecutorParams,
+                                                                  ["task"])
+        task = self.run.task
+        try:
+            self.logic = ExecutorLogic(task.period_s, task.max_voltage_v,
+                                       self.params.fallback_voltage_v,
+                                       self.params.out_of_bounds)
+        except InvalidInput as err:
+            raise ConfigError(str(err)) from None
+        self.refused_states = 0
+        self.plan_latency_ms = Rolling()   # state stamp -> plan received
+        self.state_age_ms = Rolling()      # state stamp -> state received
+
+        self.command_pub = self.create_publisher(Float64MultiArray, common.COMMAND,
+                                                 common.COMMAND_QOS)
+        self.create_subscription(JointState, common.JOINT_STATES, self.on_joint_state,
+                                 common.JOINT_STATES_QOS)
+        self.create_subscription(JointTrajectory, common.PLAN, self.on_plan, common.PLAN_QOS)
+        self.create_subscription(String, common.EPISODE, self.on_episode, common.EPISODE_QOS)
+        self.diagnostics = common.Diagnostics(self, self.params.diagnostics_period_s,
+                                              self.collect)
+        self._msg = Float64MultiArray()
+        self.get_logger().info(f"executor ready: dt {task.period_s} s, V_max "
+                               f"{task.max_voltage_v} V, fallback "
+                               f"{self.params.fallback_voltage_v} V")
+
+    # ---------------------------------------------------------------- callbacks
+
+    def on_joint_state(self, msg: JointState) -> None:
+        stamp = msg.header.stamp
+        try:
+            sample = joint_state_sample(stamp_to_ns(stamp.sec, stamp.nanosec), msg.name,
+                                        msg.position, msg.velocity, msg.effort)
+        except InvalidInput as err:
+            self.refused_states += 1
+            self.get_logger().warning(f"refused joint state: {err}", throttle_duration_sec=1.0)
+            return
+        voltage_v, _ = self.logic.on_state(sample.stamp_ns)
+        self._msg.data = [voltage_v]
+        self.command_pub.publish(self._msg)
+        self.state_age_ms.add((common.now_ns(self) - sample.stamp_ns) * 1e-6)
+        if self.logic.consecutive_gaps == 1:
+            self.get_logger().warning(f"gap at tick {self.logic.tick}: no planned action, "
+                                      f"sending {voltage_v} V", throttle_duration_sec=1.0)
+
+    def on_plan(self, msg: JointTrajectory) -> None:
+        received_ns = common.now_ns(self)
+        stamp_ns = stamp_to_ns(msg.header.stamp.sec, msg.header.stamp.nanosec)
+        try:
+            self.logic.on_plan(stamp_ns, [p.time_from_start.sec + 1e-9 * p.time_from_start.nanosec
+                                          for p in msg.points], [p.effort for p in msg.points])
+        except InvalidInput as err:
+            self.get_logger().warning(f"refused plan stamped {stamp_ns}: {err}",
+                                      throttle_duration_sec=1.0)
+            return
+        self.plan_latency_ms.add((received_ns - stamp_ns) * 1e-6)
+
+    def on_episode(self, msg: String) -> None:
+        try:
+            event = EpisodeEvent.from_json(msg.data)
+        except InvalidInput as err:
+            self.get_logger().warning(f"ignored episode record: {err}")
+            return
+        self.logic.in_episode = event.event == "start"
+
+    # ---------------------------------------------------------------- reporting
+
+    def values(self) -> dict:
+        return {**self.logic.counters(), "states_refused": self.refused_states,
+                "plan_latency_ms_p50": self.plan_latency_ms.percentile(50),
+                "plan_latency_ms_p99": self.plan_latency_ms.percentile(99),
+                "plan_latency_ms_max": self.plan_latency_ms.max(),
+                "state_age_ms_p99": self.state_age_ms.percentile(99)}
+
+    def collect(self):
+        values = self.values()
+        if not self.logic.armed:
+            return common.Diagnostics.WARN, "waiting for the first plan", values
+        if self.logic.gaps:
+            return common.Diagnostics.WARN, f"{self.logic.gaps} gaps", values
+        return common.Diagnostics.OK, "no gaps", values
+
+    def close(self) -> None:
+        print("SUMMARY " + json.dumps({"node": "executor", **self.values()}), flush=True)
+
+
+def main(argv: list[str] | None = None) -> int:
+    return common.run_node("executor", SUMMARY, ExecutorParams, ["task"], ExecutorNode, argv)
+
+
+if __name__ == "__main__":
+    sys.exit(main())

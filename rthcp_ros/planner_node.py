@@ -1,0 +1,322 @@
+"""planner: RT-HCP d-step MPC on the live joint states, one inference at a time.
+
+On every d-th accepted /furuta/joint_states message (or the first one after the previous
+inference finished, if it ran late) the callback hands the state to a worker thread and
+returns. The worker plans H^p actions for ticks k+d ... with the rthcp_core controller, from
+the d actions still pending for ticks k ... k+d-1, and publishes them on /rthcp/plan stamped
+with the state's stamp.
+
+Pending actions: the planner keeps a mirror ActionBuffer of the plans it published, ticked
+by the same joint states the executor ticks on, and reads ``pending(k, d)`` from it. This is
+exact whenever the executor received every plan (reliable QoS on one host), and needs no
+extra topic or round trip; the executor's late/ignored counters on /diagnostics show when it
+would not be.
+
+Weights: /rthcp/checkpoint announces a file; a loader thread reads it and stages the new
+networks; the worker swaps them in between two decisions, never during one. Exploration
+noise only in training episodes (the episode records say which).
+"""
+from __future__ import annotations
+
+import json
+import sys
+import threading
+import time
+from dataclasses import dataclass
+
+import numpy as np
+import torch
+from builtin_interfaces.msg import Duration
+from rclpy.node import Node
+from sensor_msgs.msg import JointState
+from std_msgs.msg import String
+from trajectory_msgs.msg import JointTrajectory, JointTrajectoryPoint
+
+from rthcp_core.action_buffer import ActionBuffer
+from rthcp_core.bag import EpisodeEvent
+from rthcp_core.checkpoint import CheckpointError, load_checkpoint
+from rthcp_core.config import ConfigError
+from rthcp_core.controllers import RTHCPController, TD3Controller
+from rthcp_core.model import make_model
+from rthcp_core.planner import HybridPlanner
+from rthcp_core.ros_logic import DecisionSchedule, PlannerParams, Rolling, joint_state_sample, \
+    networks_from_payload, ns_to_stamp, plan_points, stamp_to_ns
+from rthcp_core.td3 import TD3Agent
+from rthcp_core.validation import InvalidInput
+from rthcp_ros import common
+
+SUMMARY = "planner: RT-HCP hybrid CEM d-step MPC (or TD3) on the joint states -> /rthcp/plan."
+RUN_SECTIONS = ["algorithm", "seed", "delay_steps", "torch_threads", "task", "physics",
+                "model", "td3", "planner"]
+
+
+@dataclass
+class _Job:
+    tick: int
+    stamp_ns: int
+    state: np.ndarray
+
+
+class PlannerNode(Node):
+    def __init__(self) -> None:
+        super().__init__("planner")
+        self.params, self.run, _ = common.declare_node_parameters(self, PlannerParams,
+                                                                  RUN_SECTIONS)
+        run = self.run
+        torch.set_num_threads(run.torch_threads)
+        self.task = run.task
+        self.period_s = run.task.period_s
+        self.version = -1                    # checkpoint version planned with (-1: initial)
+        self.learner_step = 0                # the learner's step of that checkpoint
+        if self.params.checkpoint:
+            try:
+                model, agent, meta = networks_from_payload(load_checkpoint(
+                    self.params.checkpoint))
+            except (CheckpointError, InvalidInput) as err:
+                raise ConfigError(f"checkpoint = {self.params.checkpoint!r}: {err}") from None
+            self.version = int(meta.get("version", 0))
+            self.learner_step = int(meta.get("step", 0))
+        else:
+            model = make_model(run.model, run.physics, run.task, seed=run.seed)
+            agent = TD3Agent(run.td3, run.seed)
+        self.agent = agent
+        self.train_ticks = 0                 # training-episode states seen (noise schedule)
+        rng = np.random.default_rng(run.seed + 3)
+        noise = lambda: self.agent.exploration_std(  # noqa: E731
+            max(self.train_ticks, self.learner_step))
+        self.hybrid: HybridPlanner | None = None
+        if run.algorithm == "rthcp":
+            self.hybrid = HybridPlanner(model, agent, run.planner, run.task, seed=run.seed + 4)
+            self.controller = RTHCPController(self.hybrid, noise, rng)
+        else:
+            self.controller = TD3Controller(agent, noise, rng)
+        self.plan_times_ms = Rolling()
+        self.delay_steps = self._choose_delay()
+
+        self.mirror = ActionBuffer(fallback_action=0.0)
+        self.schedule = DecisionSchedule(self.delay_steps)
+        self.explore = self.params.explore_without_episode
+        self.active = True                   # False between an episode end and the next start
+        self.refused_states = 0
+        self.swaps = 0
+        self.swap_failures = 0
+        self.load_ms = Rolling()
+        self._job: _Job | None = None
+        self._reset_warm_start = False
+        self._staged = None                  # (model, agent, version, step) to swap in
+        self._cond = threading.Condition()
+        self._stop = threading.Event()
+        self._load_queue: list[str] = []
+        self._load_cond = threading.Condition()
+
+        self.plan_pub = self.create_publisher(JointTrajectory, common.PLAN, common.PLAN_QOS)
+        self.create_subscription(JointState, common.JOINT_STATES, self.on_joint_state,
+                                 common.JOINT_STATES_QOS)
+        self.create_subscription(String, common.EPISODE, self.on_episode, common.EPISODE_QOS)
+        self.create_subscription(String, common.CHECKPOINT, self.on_checkpoint,
+                                 common.CHECKPOINT_QOS)
+        self.diagnostics = common.Diagnostics(self, self.params.diagnostics_period_s,
+                                              self.collect)
+        self._worker = threading.Thread(target=self._work, name="planner-worker", daemon=True)
+        self._loader = threading.Thread(target=self._load, name="planner-loader", daemon=True)
+        self._worker.start()
+        self._loader.start()
+
+    # ---------------------------------------------------------------- start-up
+
+    def _choose_delay(self) -> int:
+        run = self.run
+        if run.algorithm == "td3":
+            if run.delay_steps not in (0, 1):
+                raise ConfigError(f"delay_steps = {run.delay_steps!r}: the TD3 baseline acts "
+                                  "on the next tick (d = 1)")
+            return 1
+        if run.delay_steps > run.planner.horizon:
+            raise ConfigError(f"delay_steps = {run.delay_steps!r}: must be <= planner.horizon "
+                              f"({run.planner.horizon}), or the plan cannot cover the next one")
+        if run.delay_steps > 0:
+            self.get_logger().info(f"d = {run.delay_steps} (fixed by delay_steps)")
+            return run.delay_steps
+        from rthcp_core.calibrate import he_min, measure_plan_times
+        times_s = measure_plan_times(self.hybrid, n=self.params.calibration_plans)
+        self.hybrid.reset()
+        for t in times_s:
+            self.plan_times_ms.add(t * 1e3)
+        p50, p99 = np.percentile(times_s, 50), np.percentile(times_s, 99)
+        d = he_min(float(p99), self.period_s)
+        cfg = run.planner
+        self.get_logger().info(
+            f"calibration (Table I): H^p={cfg.horizon} P={cfg.population} I={cfg.iterations} "
+            f"threads={cfg.threads} dtype={cfg.dtype}: T_i p50 {p50 * 1e3:.1f} ms, "
+            f"p99 {p99 * 1e3:.1f} ms over {len(times_s)} plans -> H_e,min = d = {d} "
+            f"({d * self.period_s * 1e3:.0f} ms)")
+        if d > cfg.horizon:
+            raise ConfigError(f"planner.horizon = {cfg.horizon}: below the calibrated d = {d} "
+                              "(a plan could not cover the time until the next one)")
+        return d
+
+    # ---------------------------------------------------------------- callbacks
+
+    def on_joint_state(self, msg: JointState) -> None:
+        stamp = msg.header.stamp
+        try:
+            sample = joint_state_sample(stamp_to_ns(stamp.sec, stamp.nanosec), msg.name,
+                                        msg.position, msg.velocity, msg.effort)
+        except InvalidInput as err:
+            self.refused_states += 1
+            self.get_logger().warning(f"refused joint state: {err}", throttle_duration_sec=1.0)
+            return
+        with self._cond:
+            if self.schedule.on_state(self.active):   # hand over; the worker plans
+                self._job = _Job(self.schedule.tick, sample.stamp_ns, sample.state)
+                self._cond.notify()
+        self.mirror.pop(self.schedule.tick)
+        if self.explore and self.active:
+            self.train_ticks += 1
+
+    def on_episode(self, msg: String) -> None:
+        try:
+            event = EpisodeEvent.from_json(msg.data)
+        except InvalidInput as err:
+            self.get_logger().warning(f"ignored episode record: {err}")
+            return
+        if event.event == "start":
+            self.explore = not event.evaluation
+            self.active = True
+            with self._cond:
+                self._reset_warm_start = True
+        else:
+            self.active = False
+
+    def on_checkpoint(self, msg: String) -> None:
+        try:
+            info = json.loads(msg.data)
+            path = str(info["path"])
+        except (ValueError, TypeError, KeyError) as err:
+            self.get_logger().warning(f"ignored checkpoint announcement {msg.data!r:.200}: "
+                                      f"{type(err).__name__} {err}")
+            return
+        with self._load_cond:
+            self._load_queue[:] = [path]     # only the newest matters
+            self._load_cond.notify()
+
+    # ---------------------------------------------------------------- threads
+
+    def _load(self) -> None:
+        while not self._stop.is_set():
+            with self._load_cond:
+                while not self._load_queue and not self._stop.is_set():
+                    self._load_cond.wait(0.5)
+                if self._stop.is_set():
+                    return
+                path = self._load_queue.pop()
+            t0 = time.perf_counter()
+            try:
+                model, agent, meta = networks_from_payload(load_checkpoint(path))
+            except (CheckpointError, InvalidInput, ConfigError, OSError) as err:
+                self.swap_failures += 1
+                self.get_logger().warning(f"checkpoint {path} not loaded, keeping version "
+                                          f"{self.version}: {err}")
+                continue
+            self.load_ms.add((time.perf_counter() - t0) * 1e3)
+            with self._cond:
+                self._staged = (model, agent, int(meta.get("version", 0)),
+                                int(meta.get("step", 0)), path)
+
+    def _swap_if_staged(self) -> None:
+        with self._cond:
+            staged, self._staged = self._staged, None
+        if staged is None:
+            return
+        model, agent, version, step, path = staged
+        if self.hybrid is not None:
+            self.hybrid.set_networks(model, agent)
+        else:
+            self.controller.agent = agent
+        self.agent = agent
+        self.version, self.learner_step = version, step
+        self.swaps += 1
+        self.get_logger().info(f"planning with checkpoint version {version} ({path})")
+
+    def _work(self) -> None:
+        while not self._stop.is_set():
+            with self._cond:
+                while self._job is None and not self._stop.is_set():
+                    self._cond.wait(0.5)
+                if self._stop.is_set():
+                    return
+                job, self._job = self._job, None
+                reset, self._reset_warm_start = self._reset_warm_start, False
+            try:
+                self._decide(job, reset)
+            except Exception as err:  # noqa: BLE001 - log, keep the node alive, no plan sent
+                self.get_logger().error(f"decision at tick {job.tick} failed: "
+                                        f"{type(err).__name__}: {err}")
+            finally:
+                with self._cond:
+                    self.schedule.done()
+
+    def _decide(self, job: _Job, reset: bool) -> None:
+        self._swap_if_staged()               # between decisions only
+        if reset and self.hybrid is not None:
+            self.hybrid.reset()
+        d = self.delay_steps
+        pending = self.mirror.pending(job.tick, d)
+        t0 = time.perf_counter()
+        actions = np.asarray(self.controller.decide(job.state, pending, self.explore),
+                             dtype=float).reshape(-1)
+        self.plan_times_ms.add((time.perf_counter() - t0) * 1e3)
+        msg = JointTrajectory()
+        msg.header.stamp.sec, msg.header.stamp.nanosec = ns_to_stamp(job.stamp_ns)
+        msg.joint_names = ["rotor"]
+        for t_s, volts in plan_points(actions, d, self.period_s, self.task.max_voltage_v):
+            sec, nanosec = ns_to_stamp(int(round(t_s * 1e9)))
+            msg.points.append(JointTrajectoryPoint(
+                effort=[volts], time_from_start=Duration(sec=sec, nanosec=nanosec)))
+        self.plan_pub.publish(msg)
+        self.mirror.submit(job.tick, job.tick + d, actions,
+                           current_tick=self.schedule.tick + 1)
+
+    # ---------------------------------------------------------------- reporting
+
+    def values(self) -> dict:
+        return {"algorithm": self.run.algorithm, "d": self.delay_steps,
+                "horizon": self.run.planner.horizon,
+                "t_i_ms_p50": self.plan_times_ms.percentile(50),
+                "t_i_ms_p99": self.plan_times_ms.percentile(99),
+                "t_i_ms_max": self.plan_times_ms.max(),
+                "decisions": self.schedule.decisions, "late_decisions": self.schedule.late,
+                "explore": self.explore, "active": self.active,
+                "noise_std": (self.agent.exploration_std(max(self.train_ticks,
+                                                             self.learner_step))
+                              if self.explore else 0.0),
+                "checkpoint_version": self.version, "swaps": self.swaps,
+                "swap_failures": self.swap_failures,
+                "checkpoint_load_ms_max": self.load_ms.max(),
+                "states_refused": self.refused_states, "ticks": self.schedule.tick + 1}
+
+    def collect(self):
+        values = self.values()
+        if self.schedule.late:
+            return (common.Diagnostics.WARN, f"{self.schedule.late} decisions late "
+                    f"(T_i p99 {values['t_i_ms_p99']:.1f} ms vs d dt "
+                    f"{self.delay_steps * self.period_s * 1e3:.0f} ms)", values)
+        return common.Diagnostics.OK, f"d = {self.delay_steps}", values
+
+    def close(self) -> None:
+        self._stop.set()
+        with self._cond:
+            self._cond.notify_all()
+        with self._load_cond:
+            self._load_cond.notify_all()
+        self._worker.join(timeout=2.0)
+        self._loader.join(timeout=2.0)
+        print("SUMMARY " + json.dumps({"node": "planner", **self.values()}), flush=True)
+
+
+def main(argv: list[str] | None = None) -> int:
+    return common.run_node("planner", SUMMARY, PlannerParams, RUN_SECTIONS, PlannerNode, argv)
+
+
+if __name__ == "__main__":
+    sys.exit(main())

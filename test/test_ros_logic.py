@@ -1,0 +1,320 @@
+"""rthcp_core.ros_logic: what the ROS nodes decide, tested without ROS."""
+from __future__ import annotations
+
+import math
+
+import numpy as np
+import pytest
+import torch
+
+from rthcp_core import task as task_fn
+from rthcp_core.bag import EpisodeEvent
+from rthcp_core.config import ConfigError, RunConfig, TaskConfig, from_dict
+from rthcp_core.ros_logic import (BridgeParams, DecisionSchedule, ExecutorLogic,
+                                  ExecutorParams, LearnerParams, PlannerParams,
+                                  RecorderParams, StampTicks, TickJitter, TransitionBuilder,
+                                  JointSample, check_plan, describe_fields, diagnostic_values,
+                                  flatten, format_value, joint_state_fields, joint_state_sample,
+                                  merge, networks_from_payload, ns_to_stamp, plan_points,
+                                  require_known, stamp_to_ns, unflatten)
+from rthcp_core.validation import InvalidInput
+
+DT = 0.02
+DT_NS = 20_000_000
+T0 = 1_700_000_000_000_000_000
+
+
+# --------------------------------------------------------------------------- joint states
+
+def test_joint_state_round_trip_and_any_name_order():
+    names, pos, vel, eff = joint_state_fields([0.1, 3.0, -1.0, 2.0], 1.5)
+    assert names == ["rotor", "pendulum"] and eff == [1.5, 0.0]
+    s = joint_state_sample(T0, names, pos, vel, eff)
+    np.testing.assert_array_equal(s.state, [0.1, 3.0, -1.0, 2.0])
+    assert s.applied_voltage_v == 1.5 and s.stamp_ns == T0
+    swapped = joint_state_sample(T0, ["pendulum", "rotor"], [3.0, 0.1], [2.0, -1.0], [0.0, 1.5])
+    np.testing.assert_array_equal(swapped.state, s.state)
+    assert swapped.applied_voltage_v == 1.5
+
+
+def test_joint_state_without_effort_has_no_voltage():
+    assert joint_state_sample(T0, ["rotor", "pendulum"], [0, 0], [0, 0], []).applied_voltage_v \
+        is None
+
+
+@pytest.mark.parametrize("names, pos, vel, eff, field", [
+    (["rotor", "arm"], [0, 0], [0, 0], [0, 0], "JointState.name"),
+    (["rotor"], [0], [0], [0], "JointState.name"),
+    (["rotor", "rotor"], [0, 0], [0, 0], [0, 0], "JointState.name"),
+    (["rotor", "pendulum"], [0, 0, 0], [0, 0], [0, 0], "JointState.position"),
+    (["rotor", "pendulum"], [0, 0], [0], [0, 0], "JointState.velocity"),
+    (["rotor", "pendulum"], [0, 0], [0, 0], [0], "JointState.effort"),
+    (["rotor", "pendulum"], [0, math.nan], [0, 0], [0, 0], "JointState.position[1]"),
+    (["rotor", "pendulum"], [0, 0], [math.inf, 0], [0, 0], "JointState.velocity[0]"),
+    (["rotor", "pendulum"], [0, 0], [0, 0], [math.nan, 0], "JointState.effort[0]"),
+])
+def test_bad_joint_state_is_refused_naming_the_field(names, pos, vel, eff, field):
+    with pytest.raises(InvalidInput, match=field.replace("[", r"\[").replace("]", r"\]")):
+        joint_state_sample(T0, names, pos, vel, eff)
+
+
+def test_joint_state_without_stamp_is_refused():
+    with pytest.raises(InvalidInput, match="header.stamp"):
+        joint_state_sample(0, ["rotor", "pendulum"], [0, 0], [0, 0], [0, 0])
+
+
+def test_stamp_conversions_invert():
+    sec, nanosec = ns_to_stamp(T0 + 123)
+    assert stamp_to_ns(sec, nanosec) == T0 + 123 and 0 <= nanosec < 1_000_000_000
+
+
+# --------------------------------------------------------------------------- plans
+
+def test_plan_points_then_check_plan_round_trip():
+    actions = [0.5, -1.0, 0.25, 0.0, 1.0]
+    points = plan_points(actions, delay_steps=2, period_s=DT, max_voltage_v=4.0)
+    assert [round(t / DT) for t, _ in points] == [2, 3, 4, 5, 6]
+    plan = check_plan([t for t, _ in points], [[v] for _, v in points], DT, 4.0)
+    assert plan.offset_ticks == 2 and plan.clamped == 0
+    np.testing.assert_allclose(plan.actions, actions)
+
+
+@pytest.mark.parametrize("times, efforts, match", [
+    ([], [], "no points"),
+    ([0.04, 0.04], [[1.0], [1.0]], r"points\[1\].time_from_start .* not increasing"),
+    ([0.06, 0.04], [[1.0], [1.0]], r"points\[1\].time_from_start .* not increasing"),
+    ([0.04, 0.08], [[1.0], [1.0]], r"points\[1\].time_from_start .* skips ticks"),
+    ([0.05], [[1.0]], "tick grid"),
+    ([-0.04], [[1.0]], ">= 0"),
+    ([0.04], [[1.0, 2.0]], r"points\[0\].effort has 2 values"),
+    ([0.04], [[]], r"points\[0\].effort has 0 values"),
+    ([0.04, 0.06], [[1.0], [math.nan]], r"points\[1\].effort\[0\]"),
+    ([0.04, 0.06], [[1.0]], "2 times but 1 efforts"),
+])
+def test_bad_plan_is_refused_naming_the_point(times, efforts, match):
+    with pytest.raises(InvalidInput, match=match):
+        check_plan(times, efforts, DT, 4.0)
+
+
+def test_out_of_bounds_effort_is_clamped_and_counted_or_refused():
+    plan = check_plan([0.04, 0.06, 0.08], [[9.0], [-4.5], [1.0]], DT, 4.0, "clamp")
+    np.testing.assert_allclose(plan.actions, [1.0, -1.0, 0.25])
+    assert plan.clamped == 2
+    with pytest.raises(InvalidInput, match=r"points\[0\].effort\[0\] = 9.0 V: outside"):
+        check_plan([0.04, 0.06], [[9.0], [1.0]], DT, 4.0, "refuse")
+
+
+def test_stamp_ticks_exact_near_and_unknown():
+    ticks = StampTicks(DT, history=4)
+    for k in range(6):
+        ticks.record(T0 + k * DT_NS, k)
+    assert ticks.tick_of(T0 + 5 * DT_NS) == 5
+    assert ticks.tick_of(T0 + 4 * DT_NS + 3_000_000) == 4          # within half a period
+    assert ticks.tick_of(T0 + 0 * DT_NS) is None                    # evicted
+    assert ticks.tick_of(T0 + 9 * DT_NS) is None                    # never seen
+
+
+# --------------------------------------------------------------------------- executor
+
+def _plan(logic: ExecutorLogic, k: int, d: int, actions, vmax: float = 4.0):
+    points = plan_points(actions, d, DT, vmax)
+    return logic.on_plan(T0 + k * DT_NS, [t for t, _ in points], [[v] for _, v in points])
+
+
+def test_executor_plays_plans_and_a_late_plan_is_covered_by_the_previous_tail():
+    logic = ExecutorLogic(DT, 4.0)
+    played = []
+    for k in range(12):
+        if k == 2:                                   # on time: decided at 0, for ticks 2..6
+            assert _plan(logic, 0, 2, [0.1, 0.2, 0.3, 0.4, 0.5]).accepted
+        if k == 6:                                   # late: decided at 2 for 4..8, arrives at 6
+            result = _plan(logic, 2, 2, [0.6, 0.7, 0.8, 0.9, 1.0])
+            assert result.late and result.dropped_past == 2
+        played.append(logic.on_state(T0 + k * DT_NS))
+    volts = [round(v, 6) for v, _ in played]
+    # ticks 4, 5 were still covered by the first plan's tail when the second one was late
+    assert volts[:9] == [0.0, 0.0, 0.4, 0.8, 1.2, 1.6, 3.2, 3.6, 4.0]
+    assert logic.gaps == 3 and logic.counters()["plans_late"] == 1   # ticks 9..11
+
+
+def test_executor_counts_gaps_only_after_a_plan_played_and_inside_episodes():
+    logic = ExecutorLogic(DT, 4.0)
+    for k in range(5):                               # start-up: no plan yet, not gaps
+        assert logic.on_state(T0 + k * DT_NS) == (0.0, False)
+    assert logic.gaps == 0 and logic.counters()["fallback_ticks"] == 5
+    _plan(logic, 4, 1, [0.5, 0.5])
+    assert logic.on_state(T0 + 5 * DT_NS) == (2.0, True)
+    assert logic.on_state(T0 + 6 * DT_NS) == (2.0, True)
+    for k in range(7, 10):                           # the planner died: 0 V and gaps
+        assert logic.on_state(T0 + k * DT_NS) == (0.0, False)
+    assert logic.gaps == 3 and logic.max_consecutive_gaps == 3
+    logic.in_episode = False                         # homing: fallback, not a gap
+    logic.on_state(T0 + 10 * DT_NS)
+    assert logic.gaps == 3
+
+
+def test_executor_refuses_bad_and_unmatched_plans_and_counts_them():
+    logic = ExecutorLogic(DT, 4.0)
+    logic.on_state(T0)
+    with pytest.raises(InvalidInput, match="matches no recent joint state"):
+        _plan(logic, 7, 1, [0.1])
+    with pytest.raises(InvalidInput, match="not increasing"):
+        logic.on_plan(T0, [0.04, 0.02], [[1.0], [1.0]])
+    logic.on_plan(T0, [0.02, 0.04], [[5.0], [1.0]])
+    c = logic.counters()
+    assert (c["plans_unmatched"], c["plans_refused"], c["efforts_clamped"]) == (1, 1, 1)
+    with pytest.raises(InvalidInput, match="fallback_voltage_v"):
+        ExecutorLogic(DT, 4.0, fallback_voltage_v=5.0)
+
+
+def test_decision_schedule_every_d_and_late_when_busy():
+    sched = DecisionSchedule(3)
+    decided = [k for k in range(7) if sched.on_state() and (sched.done() or True)]
+    assert decided == [0, 3, 6] and sched.late == 0
+    sched = DecisionSchedule(2)
+    assert sched.on_state()                          # tick 0, inference runs long
+    assert [sched.on_state() for _ in range(3)] == [False, False, False]   # ticks 1..3
+    sched.done()
+    assert sched.on_state() and sched.late == 1      # tick 4 (was due at 2)
+    assert not sched.on_state(active=True)
+    with pytest.raises(InvalidInput):
+        DecisionSchedule(0)
+
+
+# --------------------------------------------------------------------------- transitions
+
+def _sample(k: int, state, volts: float | None) -> JointSample:
+    return JointSample(T0 + k * DT_NS, np.asarray(state, dtype=float), volts)
+
+
+def test_transitions_never_cross_a_reset_and_take_the_applied_voltage():
+    task = TaskConfig()
+    builder = TransitionBuilder(task)
+    rng = np.random.default_rng(0)
+    states = rng.normal(size=(10, 4))
+    # episode 0: ticks 0..3 (4 states), ends terminated; episode 1: ticks 4..9
+    events = [EpisodeEvent("start", 0, 0, T0), EpisodeEvent("end", 0, 3, T0 + 3 * DT_NS, True),
+              EpisodeEvent("start", 1, 4, T0 + 4 * DT_NS, evaluation=True),
+              EpisodeEvent("end", 1, 9, T0 + 9 * DT_NS)]
+    builder.add_event(events[1])                     # an end record before its states
+    for k in range(10):
+        builder.add_sample(_sample(k, states[k], 0.4 * k))
+        if k == 5:
+            builder.add_event(events[0])
+    builder.add_event(events[3])
+    builder.add_event(events[2])
+    builder.add_event(events[2])                     # a latched duplicate
+    episodes = builder.pop_finished()
+    assert [e.episode for e in episodes] == [0, 1]
+    first, second = episodes
+    assert len(first.transitions) == 3 and len(second.transitions) == 5
+    assert second.evaluation and not first.evaluation
+    for t in first.transitions + second.transitions:   # no transition spans ticks 3 -> 4
+        assert not (np.allclose(t.state, states[3]) and np.allclose(t.next_state, states[4]))
+    t0 = first.transitions[0]
+    assert t0.action == pytest.approx(0.4 * 1 / task.max_voltage_v)   # effort of state 1
+    assert t0.reward == pytest.approx(float(task_fn.reward(states[1], t0.action)))
+    assert [t.terminated for t in first.transitions] == [False, False, True]
+    assert not any(t.terminated for t in second.transitions)
+    assert first.transitions[0].episode_id != second.transitions[0].episode_id
+    assert builder.pop_finished() == []              # emitted once
+
+
+def test_transitions_wait_for_missing_states_and_break_at_a_stamp_gap():
+    builder = TransitionBuilder(TaskConfig())
+    builder.add_event(EpisodeEvent("start", 0, 0, T0))
+    builder.add_event(EpisodeEvent("end", 0, 5, T0 + 5 * DT_NS))
+    for k in (0, 1, 2, 4, 5):                        # tick 3 lost
+        builder.add_sample(_sample(k, [0, 0, 0, 0], 1.0))
+    assert builder.pop_finished() == []              # could still arrive
+    builder.add_sample(_sample(7, [0, 0, 0, 0], 1.0))  # a later state: it will not
+    (episode,) = builder.pop_finished()
+    assert len(episode.transitions) == 3 and episode.missing_ticks == 1   # 0-1, 1-2, 4-5
+
+
+def test_states_outside_episodes_are_dropped():
+    builder = TransitionBuilder(TaskConfig())
+    for k in range(3):                               # homing, before any episode
+        builder.add_sample(_sample(k, [0, 0, 0, 0], 0.0))
+    builder.add_event(EpisodeEvent("start", 0, 3, T0 + 3 * DT_NS))
+    builder.add_sample(_sample(3, [0, 0, 0, 0], 0.0))
+    builder.pop_finished()
+    assert builder.dropped_samples == 3
+
+
+# --------------------------------------------------------------------------- parameters
+
+@pytest.mark.parametrize("cls, values, name", [
+    (BridgeParams, {"backend": "usb"}, "backend = 'usb'"),
+    (BridgeParams, {"eval_every": -1}, "eval_every = -1"),
+    (BridgeParams, {"realtime_priority": 120}, "realtime_priority = 120"),
+    (ExecutorParams, {"out_of_bounds": "wrap"}, "out_of_bounds = 'wrap'"),
+    (ExecutorParams, {"diagnostics_period_s": 0}, "diagnostics_period_s = 0"),
+    (PlannerParams, {"calibration_plans": 1}, "calibration_plans = 1"),
+    (RecorderParams, {"topics": ["furuta/joint_states"]}, "topics = "),
+    (RecorderParams, {"bag_name": "a/b"}, "bag_name = 'a/b'"),
+    (LearnerParams, {"nice": 30}, "nice = 30"),
+    (LearnerParams, {"keep_checkpoints": 0}, "keep_checkpoints = 0"),
+    (ExecutorParams, {"fallback_voltage_v": "zero"}, "fallback_voltage_v = 'zero'"),
+])
+def test_invalid_node_parameters_name_the_parameter_and_value(cls, values, name):
+    with pytest.raises(ConfigError, match=name.replace("[", r"\[")):
+        from_dict(cls, values, cls.__name__)
+
+
+def test_every_parameter_has_a_description_from_the_field_comment():
+    task = describe_fields(TaskConfig)
+    assert task["period_s"].startswith("control period")
+    for cls in (BridgeParams, ExecutorParams, PlannerParams, RecorderParams, LearnerParams,
+                RunConfig):
+        descriptions = describe_fields(cls)
+        assert all(descriptions.values()), cls
+    assert describe_fields(BridgeParams)["backend"].startswith('"sim"')
+
+
+def test_flatten_unflatten_merge_rebuild_the_run_config():
+    run = RunConfig()
+    flat = flatten(run)
+    assert flat["task.max_voltage_v"][0] == 4.0 and "twin.param_errors" not in flat
+    values = {name: value for name, (value, _) in flat.items()}
+    values["planner.horizon"] = 7
+    rebuilt = from_dict(RunConfig, merge({"twin": {"param_errors": {}}}, unflatten(values)))
+    assert rebuilt.planner.horizon == 7 and rebuilt.twin.param_errors == {}
+    assert rebuilt.task == run.task
+    require_known(["task.period_s"], flat)
+    with pytest.raises(ConfigError, match=r"unknown parameter\(s\) \['task.perod_s'\]"):
+        require_known(["task.perod_s"], flat)
+
+
+def test_diagnostic_value_formatting():
+    assert format_value(3) == "3" and format_value(True) == "true"
+    assert format_value(0.000123456) == "0.0001235" and format_value(math.nan) == "nan"
+    assert format_value(np.float32(2.5)) == "2.5" and format_value("x") == "x"
+    assert diagnostic_values({"gaps": 0, "t": 1.5}) == [("gaps", "0"), ("t", "1.5")]
+
+
+def test_tick_jitter_measures_period_deviation():
+    jitter = TickJitter(DT)
+    for t in (0.0, 0.020, 0.041, 0.060, 0.130):
+        jitter.tick(t)
+    assert jitter.deviation_s.max() == pytest.approx(0.05)
+    assert jitter.overruns == 1
+
+
+# --------------------------------------------------------------------------- networks
+
+def test_networks_from_a_learner_payload_plan_like_the_learner():
+    from rthcp_core.schedule import Learner
+    config = from_dict(RunConfig, {"td3": {"hidden_sizes": [32, 32]}})
+    learner = Learner(config, capacity=100)
+    payload = learner.checkpoint_payload(step=7, episode=1)
+    model, agent, meta = networks_from_payload(payload)
+    assert meta["step"] == 7
+    states = torch.randn(5, 4)
+    torch.testing.assert_close(agent.policy(states), learner.agent.policy(states))
+    actions = torch.zeros(5)
+    with torch.no_grad():
+        torch.testing.assert_close(model.step(states, actions), learner.model.step(states,
+                                                                                  actions))
+    with pytest.raises(InvalidInput, match="lacks 'agent'"):
+        networks_from_payload({k: v for k, v in payload.items() if k != "agent"})
