@@ -1,0 +1,604 @@
+"""What the bridge drives: one small interface over the simulated twin and the serial robot.
+
+``Backend`` is the narrow hardware interface (read a state, write a voltage); ``SafeBackend``
+puts any backend behind the one ``SafetyLayer``, which is what the bridge node ticks.
+``SerialBackend`` speaks docs/protocol.md to the firmware: handshake, Config push,
+streaming States mapped to angles and filtered velocities, sequence-gap accounting, and
+reconnection with backoff when the port vanishes. Every way out of it commands 0 V first.
+"""
+from __future__ import annotations
+
+import atexit
+import select
+import time
+import weakref
+from collections import Counter, deque
+from dataclasses import dataclass
+from typing import Any, Callable, NamedTuple, Protocol, runtime_checkable
+
+import numpy as np
+
+from rthcp_core import protocol as proto
+from rthcp_core.config import RunConfig, SerialConfig
+from rthcp_core.safety import SafetyLayer
+from rthcp_core.sensing import Encoder, VelocityFilter
+from rthcp_core.validation import InvalidInput, require_finite
+
+HOST_NAME = "rthcp-host"
+HOST_VERSION = (0, 1, 0)
+
+
+@dataclass(frozen=True)
+class Sample:
+    """One device tick as the learner sees it (SI units, host conventions)."""
+    seq: int                       # device tick number
+    device_time_s: float           # the device's clock
+    host_time_s: float             # time.monotonic() when the host received it
+    stamp_s: float                 # device time mapped onto time.monotonic() (DeviceClock)
+    angles_rad: np.ndarray         # (theta, alpha), unwrapped
+    velocities_rad_s: np.ndarray   # (theta_dot, alpha_dot), the robot's velocity filter
+    applied_voltage_v: float       # what the device applied after this measurement
+    flags: int = 0                 # protocol.StatusFlag bits (0 for the simulator)
+
+    @property
+    def state(self) -> np.ndarray:
+        """(theta, alpha, theta_dot, alpha_dot), the project's state convention."""
+        return np.concatenate([self.angles_rad, self.velocities_rad_s])
+
+
+@runtime_checkable
+class Backend(Protocol):
+    """The bridge's view of a pendulum. ``read`` returns each device tick exactly once."""
+
+    def open(self) -> None: ...
+
+    def read(self, timeout_s: float) -> Sample | None:
+        """The next tick's state, or None if none arrived within ``timeout_s``."""
+
+    def write(self, voltage_v: float) -> None:
+        """The voltage to hold from now until the next write."""
+
+    def close(self) -> None:
+        """Command 0 V, then release the device. Safe to call twice."""
+
+    def reset(self, seed: int | None = None) -> bool:
+        """Start a new episode if the backend can (True); False: home the device instead."""
+
+    def diagnostics(self) -> dict[str, Any]: ...
+
+
+class DeviceError(RuntimeError):
+    """The device cannot be used as configured; the message says what to fix."""
+
+
+class ProtocolVersionError(DeviceError):
+    """The firmware speaks another protocol version than this host."""
+
+
+class DeviceClock:
+    """Maps device time onto host time: the least-delayed offset seen, allowed to drift.
+
+    offset_k = min(offset_{k-1} + drift_ppm * dt, host_k - device_k): transport delays only
+    ever add to host - device, so the minimum tracks the true offset (plus the smallest
+    delay) and the drift allowance lets it follow a device crystal slower than the host's.
+    """
+
+    def __init__(self, drift_ppm: float = 200.0):
+        self.drift = drift_ppm * 1e-6
+        self.reset()
+
+    def reset(self) -> None:
+        self._offset: float | None = None
+        self._last_device_s = 0.0
+
+    def map(self, device_time_s: float, host_time_s: float) -> float:
+        observed = host_time_s - device_time_s
+        if self._offset is None or device_time_s < self._last_device_s:
+            self._offset = observed
+        else:
+            allowed = self._offset + self.drift * (device_time_s - self._last_device_s)
+            self._offset = min(allowed, observed)
+        self._last_device_s = device_time_s
+        return device_time_s + self._offset
+
+
+# --------------------------------------------------------------------------- simulator
+
+class SimBackend:
+    """The simulated twin, one ``env.step`` per ``read`` (the bridge's timer paces it)."""
+
+    def __init__(self, env=None, config: RunConfig | None = None, seed: int | None = 0):
+        if env is None:
+            from rthcp_core.twin import make_env
+            env = make_env(config if config is not None else RunConfig())
+        self.env = env
+        self.period_s = env.task.period_s
+        self.max_voltage_v = env.task.max_voltage_v
+        self._seed = seed
+        self._voltage_v = 0.0
+        self._pending: Sample | None = None
+        self._seq = 0
+        self._open = False
+        self.episodes = 0
+
+    def open(self) -> None:
+        self._open = True
+        self.reset(self._seed)
+
+    def reset(self, seed: int | None = None) -> bool:
+        obs, _ = self.env.reset(seed=seed)
+        self.episodes += 1
+        self._voltage_v = 0.0
+        self._pending = self._sample(obs, 0.0)
+        return True
+
+    def read(self, timeout_s: float = 0.0) -> Sample | None:
+        if not self._open:
+            raise DeviceError("SimBackend.read before open()")
+        if self._pending is not None:
+            sample, self._pending = self._pending, None
+            return sample
+        obs, _, _, _, info = self.env.step(np.array([self._voltage_v / self.max_voltage_v]))
+        return self._sample(obs, float(info["applied_voltage_v"]))
+
+    def write(self, voltage_v: float) -> None:
+        require_finite("voltage_v", voltage_v)
+        self._voltage_v = float(voltage_v)
+
+    def close(self) -> None:
+        self._voltage_v = 0.0
+        self._open = False
+
+    def diagnostics(self) -> dict[str, Any]:
+        return {"backend": "sim", "seq": self._seq, "episodes": self.episodes}
+
+    def _sample(self, obs, applied_v: float) -> Sample:
+        seq = self._seq
+        self._seq += 1
+        now = time.monotonic()
+        return Sample(seq, seq * self.period_s, now, now, np.array(obs[:2], dtype=float),
+                      np.array(obs[2:], dtype=float), applied_v, 0)
+
+
+# --------------------------------------------------------------------------- safety glue
+
+class Tick(NamedTuple):
+    sample: Sample
+    trip: str | None           # latched trip: the episode must end
+    voltage_v: float           # what was written to the device this tick
+    reason: str | None         # why it differs from the last command (None: it does not)
+
+
+class SafeBackend:
+    """Any backend behind the SafetyLayer: the bridge calls ``command`` and ``tick``.
+
+    ``tick`` reads one state, checks it, and writes the voltage the safety layer allows;
+    commands are timed out in device ticks. No state within the timeout: nothing is
+    written and the firmware watchdog takes over.
+    """
+
+    def __init__(self, backend: Backend, safety: SafetyLayer | None = None):
+        self.backend = backend
+        self.safety = safety if safety is not None else SafetyLayer()
+        self._tick = 0
+
+    def __enter__(self) -> "SafeBackend":
+        self.open()
+        return self
+
+    def __exit__(self, *exc) -> None:
+        self.close()
+
+    def open(self) -> None:
+        self.backend.open()
+
+    def close(self) -> None:
+        self.backend.close()
+
+    def reset(self, seed: int | None = None) -> bool:
+        self.safety.clear_command()
+        return self.backend.reset(seed)
+
+    def command(self, voltage_v: float, homing: bool = False) -> tuple[float, str | None]:
+        return self.safety.filter_command(voltage_v, self._tick, homing)
+
+    def tick(self, timeout_s: float) -> Tick | None:
+        sample = self.backend.read(timeout_s)
+        if sample is None:
+            return None
+        self._tick = sample.seq
+        trip = self.safety.check_state(sample.angles_rad, sample.velocities_rad_s)
+        voltage_v, reason = self.safety.output(sample.seq)
+        self.backend.write(voltage_v)
+        return Tick(sample, trip, voltage_v, reason)
+
+    def diagnostics(self) -> dict[str, Any]:
+        return self.backend.diagnostics() | {"safety_trips": dict(self.safety.trips),
+                                             "safety_tripped": self.safety.tripped}
+
+
+# --------------------------------------------------------------------------- serial
+
+_SERIAL_ERRORS: tuple[type[BaseException], ...] = (OSError,)
+try:   # pyserial is a runtime dependency, but the module stays importable without it
+    import serial as _serial
+    _SERIAL_ERRORS = (_serial.SerialException, OSError)
+except ImportError:  # pragma: no cover
+    _serial = None
+
+#: every counter SerialBackend.diagnostics() reports (0 until it happens)
+COUNTERS = ("states", "commands", "writes_dropped", "seq_gaps", "missed_ticks", "seq_resets",
+            "watchdog_states", "outages", "reconnect_attempts", "reconnects",
+            "device_restarts", "states_before_handshake", "unexpected_messages")
+_RETRANSMIT_S = 0.1       # resend an unanswered Hello/Config this often during a handshake
+_LIVE: "weakref.WeakSet[SerialBackend]" = weakref.WeakSet()
+
+
+@atexit.register
+def _zero_all_at_exit() -> None:
+    for backend in list(_LIVE):
+        backend.close()
+
+
+class SerialBackend:
+    """The real pendulum's microcontroller on a serial port (docs/protocol.md).
+
+    Phases: "closed" -> "hello" -> "config" -> "streaming"; an I/O error, or no valid frame
+    for ``stall_timeout_s``, moves to "disconnected", from where ``read`` retries with
+    exponential backoff (the outage is counted and its last error kept for diagnostics).
+    A firmware of another protocol version or one refusing the Config raises DeviceError:
+    those need a person, not a retry.
+    """
+
+    def __init__(self, config: SerialConfig | None = None, max_voltage_v: float = 4.0,
+                 serial_factory: Callable[..., Any] | None = None):
+        self.config = config if config is not None else SerialConfig()
+        if not (isinstance(max_voltage_v, (int, float)) and 0 < max_voltage_v <= 65.0):
+            raise InvalidInput(f"max_voltage_v = {max_voltage_v!r}: must be in (0, 65] V")
+        c = self.config
+        self.requested_config = proto.Config(c.counts_per_rev,
+                                             proto.volts_to_mv(float(max_voltage_v)),
+                                             c.watchdog_ms)
+        self._factory = serial_factory
+        self._encoders = (Encoder(c.counts_per_rev, c.rotor_sign),
+                          Encoder(c.counts_per_rev, c.pendulum_sign))
+        self._filter = VelocityFilter(c.period_s, c.velocity_cutoff_rad_s)
+        self._clock = DeviceClock()
+        self._parser = proto.StreamParser()
+        self._port = None
+        self._queue: deque[Sample] = deque()
+        self.phase = "closed"
+        self.firmware: proto.Hello | None = None
+        self._command_seq = 0
+        self._fresh = True                    # next State starts a new stream
+        self._last_seq: int | None = None
+        self._last_device_s = 0.0
+        self._last_rx = 0.0
+        self._phase_deadline = 0.0
+        self._last_sent = 0.0
+        self._next_attempt = 0.0
+        self._backoff_s = c.reconnect_backoff_s
+        self._outage_started: float | None = None
+        self.counters: Counter[str] = Counter()
+        self.faults: Counter[str] = Counter()
+        self.last_fault: proto.Fault | None = None
+        self.last_error = ""
+        self.outage_cause = ""                # the error that began the latest outage
+        self.outage_s_total = 0.0
+
+    # ---------------------------------------------------------------- lifecycle
+
+    def __enter__(self) -> "SerialBackend":
+        self.open()
+        return self
+
+    def __exit__(self, *exc) -> None:
+        self.close()
+
+    def __del__(self) -> None:
+        try:
+            self.close()
+        except Exception:  # noqa: BLE001 - nothing may escape a finaliser
+            pass
+
+    def open(self) -> None:
+        """Connect and handshake, or raise DeviceError saying why (no retry here)."""
+        if self.phase != "closed":
+            return
+        _LIVE.add(self)
+        try:
+            self._connect(time.monotonic())
+        except _SERIAL_ERRORS as exc:
+            self._release()
+            self.phase = "closed"
+            raise DeviceError(f"cannot open {self.config.port!r}: {exc}") from exc
+        deadline = time.monotonic() + self.config.handshake_timeout_s
+        try:
+            while self.phase != "streaming":
+                now = time.monotonic()
+                if now >= deadline or self.phase == "disconnected":
+                    error = self.last_error or (
+                        f"no answer to the handshake within {self.config.handshake_timeout_s}"
+                        " s (wrong port, or not rthcp firmware?)")
+                    raise DeviceError(f"{self.config.port!r}: {error}")
+                self._pump(min(deadline - now, _RETRANSMIT_S), now)
+        except BaseException:
+            self.close()
+            raise
+
+    def close(self) -> None:
+        """0 V, then release the port; idempotent, never raises."""
+        if self.phase == "closed" and self._port is None:
+            return
+        if self._port is not None:
+            try:
+                self._send(proto.Command(self._next_command_seq(), 0))
+                self._port.flush()
+            except Exception:  # noqa: BLE001 - best effort on a possibly dead port
+                pass
+        self._release()
+        self._end_outage(time.monotonic())
+        self.phase = "closed"
+        _LIVE.discard(self)
+
+    def reset(self, seed: int | None = None) -> bool:
+        return False   # a real pendulum cannot teleport: run safety.HomingRoutine
+
+    # ---------------------------------------------------------------- I/O
+
+    def read(self, timeout_s: float) -> Sample | None:
+        """The next State as a Sample (FIFO, none skipped), or None after ``timeout_s``."""
+        if self.phase == "closed":
+            raise DeviceError("SerialBackend.read before open()")
+        deadline = time.monotonic() + max(0.0, float(timeout_s))
+        try:
+            while True:
+                if self._queue:
+                    return self._queue.popleft()
+                now = time.monotonic()
+                if now >= deadline:
+                    return None
+                self._pump(deadline - now, now)
+        except DeviceError:
+            self.close()
+            raise
+        except BaseException:
+            self._zero_quietly()
+            raise
+
+    def write(self, voltage_v: float) -> None:
+        """Send the voltage to hold; dropped (and counted) while the link is down."""
+        try:
+            mv = proto.volts_to_mv(voltage_v)
+        except InvalidInput:
+            self._zero_quietly()
+            raise
+        if self.phase != "streaming":
+            self.counters["writes_dropped"] += 1
+            return
+        try:
+            self._send(proto.Command(self._next_command_seq(), mv))
+            self.counters["commands"] += 1
+        except _SERIAL_ERRORS as exc:
+            self._outage(exc, time.monotonic())
+
+    @property
+    def pending(self) -> int:
+        """States received but not yet read."""
+        return len(self._queue)
+
+    def diagnostics(self) -> dict[str, Any]:
+        now = time.monotonic()
+        current = 0.0 if self._outage_started is None else now - self._outage_started
+        fw = self.firmware
+        return {
+            "backend": "serial", "port": self.config.port, "phase": self.phase,
+            "connected": self.phase == "streaming",
+            "firmware": None if fw is None else
+            f"{fw.firmware_name} {'.'.join(map(str, fw.firmware_version))} "
+            f"(protocol {fw.protocol_version})",
+            "outage_s_current": current, "outage_s_total": self.outage_s_total + current,
+            "last_error": self.last_error, "outage_cause": self.outage_cause,
+            "last_fault": None if self.last_fault is None else
+            f"{_fault_name(self.last_fault.code)}: {self.last_fault.detail}",
+            "faults": dict(self.faults), "pending": len(self._queue),
+            "parser": self._parser.stats.as_dict(),
+            **{name: self.counters[name] for name in COUNTERS}}
+
+    # ---------------------------------------------------------------- internals
+
+    def _next_command_seq(self) -> int:
+        seq = self._command_seq
+        self._command_seq = (seq + 1) & 0xFFFFFFFF
+        return seq
+
+    def _send(self, msg: proto.Message) -> None:
+        self._port.write(proto.encode(msg))
+
+    def _zero_quietly(self) -> None:
+        if self._port is not None and self.phase == "streaming":
+            try:
+                self._send(proto.Command(self._next_command_seq(), 0))
+            except Exception:  # noqa: BLE001 - the caller's exception matters more
+                pass
+
+    def _release(self) -> None:
+        port, self._port = self._port, None
+        if port is not None:
+            try:
+                port.close()
+            except Exception:  # noqa: BLE001
+                pass
+
+    def _connect(self, now: float) -> None:
+        c = self.config
+        factory = self._factory
+        if factory is None:
+            if _serial is None:   # pragma: no cover
+                raise DeviceError("pyserial is not installed")
+            factory = _serial.Serial
+        self._port = factory(port=c.port, baudrate=c.baud, timeout=0,
+                             write_timeout=c.write_timeout_s)
+        self._port.reset_input_buffer()
+        self._parser.reset()
+        self.phase = "hello"
+        self._phase_deadline = now + c.handshake_timeout_s
+        self._last_rx = now
+        self._send(proto.Hello(proto.PROTOCOL_VERSION, HOST_NAME, HOST_VERSION))
+        self._last_sent = now
+
+    def _outage(self, error: BaseException | str, now: float) -> None:
+        self.last_error = str(error)
+        if self._outage_started is None:
+            self._outage_started = now
+            self.outage_cause = self.last_error
+            self.counters["outages"] += 1
+        self._release()
+        self.phase = "disconnected"
+        self._next_attempt = now + self._backoff_s
+        self._backoff_s = min(2.0 * self._backoff_s, self.config.reconnect_backoff_max_s)
+        self._fresh = True
+
+    def _end_outage(self, now: float) -> None:
+        if self._outage_started is not None:
+            self.outage_s_total += now - self._outage_started
+            self._outage_started = None
+
+    def _pump(self, wait_s: float, now: float) -> None:
+        """One step of the link: reconnect, retransmit, or read whatever has arrived."""
+        c = self.config
+        if self.phase == "disconnected":
+            if now < self._next_attempt:
+                time.sleep(max(0.0, min(wait_s, self._next_attempt - now)))
+                return
+            self.counters["reconnect_attempts"] += 1
+            try:
+                self._connect(now)
+            except _SERIAL_ERRORS as exc:
+                self._outage(exc, now)
+            return
+        if self.phase in ("hello", "config"):
+            if now >= self._phase_deadline:
+                self._outage(f"handshake timed out in phase {self.phase!r} after "
+                             f"{c.handshake_timeout_s} s", now)
+                return
+            if now - self._last_sent >= _RETRANSMIT_S:
+                try:
+                    self._send(proto.Hello(proto.PROTOCOL_VERSION, HOST_NAME, HOST_VERSION)
+                               if self.phase == "hello" else self.requested_config)
+                except _SERIAL_ERRORS as exc:
+                    self._outage(exc, now)
+                    return
+                self._last_sent = now
+            wait_s = min(wait_s, _RETRANSMIT_S, max(0.0, self._phase_deadline - now))
+        elif now - self._last_rx > c.stall_timeout_s:
+            self._outage(f"no valid frame for {c.stall_timeout_s} s (device stalled)", now)
+            return
+        try:
+            ready, _, _ = select.select([self._port.fileno()], [], [], max(0.0, wait_s))
+            if not ready:
+                return
+            data = self._port.read(4096)
+        except _SERIAL_ERRORS as exc:
+            self._outage(exc, time.monotonic())
+            return
+        rx_s = time.monotonic()
+        before = self._parser.stats.frames
+        for msg in self._parser.feed(data):
+            self._handle(msg, rx_s)
+        if self._parser.stats.frames > before:
+            self._last_rx = rx_s
+
+    def _handle(self, msg: proto.Message, rx_s: float) -> None:
+        if isinstance(msg, proto.State):
+            if self.phase == "streaming":
+                self._on_state(msg, rx_s)
+            else:
+                self.counters["states_before_handshake"] += 1
+        elif isinstance(msg, proto.Hello):
+            self._on_hello(msg, rx_s)
+        elif isinstance(msg, proto.Config):
+            self._on_config(msg, rx_s)
+        elif isinstance(msg, proto.Fault):
+            self._on_fault(msg)
+        else:
+            self.counters["unexpected_messages"] += 1
+
+    def _on_hello(self, hello: proto.Hello, now: float) -> None:
+        self.firmware = hello
+        if hello.protocol_version != proto.PROTOCOL_VERSION:
+            raise ProtocolVersionError(
+                f"{self.config.port!r}: firmware {hello.firmware_name!r} "
+                f"{'.'.join(map(str, hello.firmware_version))} speaks protocol version "
+                f"{hello.protocol_version}, this host speaks {proto.PROTOCOL_VERSION}; "
+                "flash the matching firmware or install the matching rthcp")
+        if self.phase == "streaming":   # the device restarted: configure it again
+            self.counters["device_restarts"] += 1
+            self._fresh = True
+        self.phase = "config"
+        self._phase_deadline = now + self.config.handshake_timeout_s
+        self._send(self.requested_config)
+        self._last_sent = now
+
+    def _on_config(self, applied: proto.Config, now: float) -> None:
+        if self.phase != "config":
+            return
+        if applied != self.requested_config:
+            raise DeviceError(f"{self.config.port!r}: firmware applied {applied}, "
+                              f"not the requested {self.requested_config}")
+        self.phase = "streaming"
+        self._backoff_s = self.config.reconnect_backoff_s
+        self._last_rx = now
+        if self._outage_started is not None:
+            self.counters["reconnects"] += 1
+        self._end_outage(now)
+
+    def _on_fault(self, fault: proto.Fault) -> None:
+        self.last_fault = fault
+        self.faults[_fault_name(fault.code)] += 1
+        if self.phase == "config" and fault.code == proto.FaultCode.BAD_CONFIG:
+            raise DeviceError(f"{self.config.port!r}: firmware refused "
+                              f"{self.requested_config}: {fault.detail}")
+        if fault.code == proto.FaultCode.VERSION_MISMATCH:
+            raise ProtocolVersionError(f"{self.config.port!r}: firmware reports a protocol "
+                                       f"version mismatch: {fault.detail}")
+
+    def _on_state(self, state: proto.State, rx_s: float) -> None:
+        self.counters["states"] += 1
+        device_s = state.device_time_us * 1e-6
+        angles = np.array([self._encoders[0].to_radians(state.rotor_counts),
+                           self._encoders[1].to_radians(state.pendulum_counts)])
+        last = self._last_seq
+        if self._fresh or last is None:
+            self._fresh = False
+            self._clock.reset()
+            self._filter.reset(angles)
+            velocities = np.zeros(2)
+        else:
+            gap = (state.seq - last) & 0xFFFFFFFF
+            if gap == 0 or gap > 0x7FFFFFFF:   # repeated or went backwards: a new stream
+                self.counters["seq_resets"] += 1
+                self._clock.reset()
+                self._filter.reset(angles)
+                velocities = np.zeros(2)
+            else:
+                if gap > 1:
+                    self.counters["seq_gaps"] += 1
+                    self.counters["missed_ticks"] += gap - 1
+                elapsed = device_s - self._last_device_s
+                velocities = self._filter.update(
+                    angles, elapsed if gap > 1 and elapsed > 0 else None)
+        self._last_seq = state.seq
+        self._last_device_s = device_s
+        if state.flags & proto.StatusFlag.WATCHDOG:
+            self.counters["watchdog_states"] += 1
+        self._queue.append(Sample(state.seq, device_s, rx_s, self._clock.map(device_s, rx_s),
+                                  angles, velocities,
+                                  proto.mv_to_volts(state.applied_voltage_mv), state.flags))
+
+
+def _fault_name(code: int) -> str:
+    try:
+        return proto.FaultCode(code).name.lower()
+    except ValueError:
+        return f"code_{code}"

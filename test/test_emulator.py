@@ -1,0 +1,216 @@
+"""SerialBackend <-> firmware emulator, end to end over a real pseudo-terminal.
+
+Each test runs the emulator (driving the twin at 50 Hz in real time) in a thread for about
+a second; the assertions are on behaviour (sequence numbers, echoed voltages, flags,
+counters), never on how fast anything was.
+"""
+import gc
+import time
+
+import numpy as np
+import pytest
+
+from rthcp_core import protocol as proto
+from rthcp_core.backends import (DeviceError, ProtocolVersionError, SafeBackend,
+                                 SerialBackend)
+from rthcp_core.config import SafetyConfig, SerialConfig
+from rthcp_core.emulator import FaultInjection, FirmwareEmulator, main
+from rthcp_core.protocol import StatusFlag
+from rthcp_core.safety import OVER_VOLTAGE, ROTOR_LIMIT, SafetyLayer
+
+
+@pytest.fixture
+def emulator():
+    emu = FirmwareEmulator(seed=0).start()
+    yield emu
+    emu.stop()
+
+
+def backend_for(emu, **overrides) -> SerialBackend:
+    return SerialBackend(SerialConfig(port=emu.port, **overrides), max_voltage_v=4.0)
+
+
+def stream(backend, n, voltage_v=None, timeout_s=0.2):
+    """Read n samples, writing ``voltage_v`` after each (None: write nothing)."""
+    samples = []
+    while len(samples) < n:
+        sample = backend.read(timeout_s)
+        assert sample is not None, f"no State within {timeout_s} s: {backend.diagnostics()}"
+        samples.append(sample)
+        if voltage_v is not None:
+            backend.write(voltage_v)
+    return samples
+
+
+def wait_until(predicate, timeout_s=1.0):
+    deadline = time.monotonic() + timeout_s
+    while time.monotonic() < deadline:
+        if predicate():
+            return True
+        time.sleep(0.005)
+    return False
+
+
+def test_handshake_then_a_50_hz_stream_of_consecutive_states(emulator):
+    with backend_for(emulator) as backend:
+        diag = backend.diagnostics()
+        assert diag["connected"] and diag["firmware"] == "rthcp-emulator 0.1.0 (protocol 1)"
+        assert emulator.configured
+        samples = stream(backend, 25, voltage_v=0.0)
+    seqs = [s.seq for s in samples]
+    assert seqs == list(range(seqs[0], seqs[0] + 25))
+    device_dt = np.diff([s.device_time_s for s in samples])
+    assert np.median(device_dt) == pytest.approx(0.02, rel=0.1)   # the device's own clock
+    assert all(s.flags & StatusFlag.CONFIGURED for s in samples)
+    assert all(np.abs(s.angles_rad).max() < 0.5 for s in samples)  # hanging near the start
+    assert backend.diagnostics()["parser"]["errors"] == 0
+
+
+def test_commands_are_applied_and_the_voltage_is_echoed(emulator):
+    with backend_for(emulator) as backend:
+        samples = stream(backend, 30, voltage_v=-1.5)
+    echoed = [s.applied_voltage_v for s in samples[5:]]
+    assert echoed == [-1.5] * len(echoed)
+    assert samples[-1].angles_rad[0] > samples[0].angles_rad[0] + 0.2  # -V: theta grows
+    assert samples[-1].velocities_rad_s[0] > 0.5                        # filtered rate
+
+
+def test_the_firmware_clamps_to_the_configured_maximum(emulator):
+    with backend_for(emulator) as backend:
+        samples = stream(backend, 8, voltage_v=6.0)     # bypassing the safety layer
+    assert samples[-1].applied_voltage_v == 4.0
+    assert samples[-1].flags & StatusFlag.CLAMPED
+
+
+def test_watchdog_zeroes_the_motor_when_commands_stop(emulator):
+    with backend_for(emulator, watchdog_ms=60) as backend:
+        assert stream(backend, 10, voltage_v=1.0)[-1].applied_voltage_v == 1.0
+        quiet = stream(backend, 12)                      # no more commands
+        assert quiet[-1].applied_voltage_v == 0.0
+        assert quiet[-1].flags & StatusFlag.WATCHDOG
+        assert emulator.watchdog_tripped
+        assert backend.faults["watchdog"] == 1
+        assert stream(backend, 3, voltage_v=0.5)[-1].applied_voltage_v == 0.5
+        assert not emulator.watchdog_tripped
+
+
+def test_unplug_and_replug_is_recovered_and_reported(emulator):
+    with backend_for(emulator, reconnect_backoff_s=0.02, reconnect_backoff_max_s=0.1) as backend:
+        before = stream(backend, 5, voltage_v=0.0)
+        emulator.disconnect(0.3)
+        nones, after = 0, []
+        deadline = time.monotonic() + 3.0
+        while len(after) < 5 and time.monotonic() < deadline:
+            sample = backend.read(0.05)
+            if sample is None:
+                nones += 1
+            else:
+                after.append(sample)
+            backend.write(0.0)
+        diag = backend.diagnostics()
+    assert len(after) == 5 and nones >= 3
+    assert after[0].seq > before[-1].seq + 10            # the device kept ticking meanwhile
+    assert diag["outages"] == 1 and diag["reconnects"] == 1
+    assert diag["outage_s_total"] > 0.25
+    assert "disconnected" in diag["outage_cause"] or "Input/output" in diag["outage_cause"]
+    assert diag["seq_gaps"] == 0                         # a new stream, not a gap
+    assert emulator.stats["pty_opens"] == 2
+
+
+def test_a_stalled_device_counts_as_an_outage_and_recovers(emulator):
+    with backend_for(emulator, stall_timeout_s=0.15, reconnect_backoff_s=0.02,
+                     handshake_timeout_s=0.2) as backend:
+        stream(backend, 3, voltage_v=0.0)
+        emulator.stall(0.4)
+        got = None
+        deadline = time.monotonic() + 3.0
+        while got is None or backend.diagnostics()["outages"] == 0:
+            assert time.monotonic() < deadline, backend.diagnostics()
+            got = backend.read(0.05)
+        stream(backend, 3, voltage_v=0.0)
+        diag = backend.diagnostics()
+    assert diag["outages"] == 1 and diag["reconnects"] == 1
+    assert "stalled" in diag["outage_cause"]
+
+
+def test_a_protocol_version_mismatch_is_refused_clearly():
+    with FirmwareEmulator(protocol_version=2) as emu:
+        backend = backend_for(emu)
+        with pytest.raises(ProtocolVersionError, match="protocol version 2, this host speaks 1"):
+            backend.open()
+        assert backend.phase == "closed" and not emu.configured
+
+
+def test_a_config_the_firmware_refuses_is_reported(emulator):
+    backend = SerialBackend(SerialConfig(port=emulator.port), max_voltage_v=24.0)
+    with pytest.raises(DeviceError, match="max_voltage_mv=24000"):
+        backend.open()
+
+
+def test_corrupted_dropped_and_garbage_frames_are_survived_and_counted():
+    faults = FaultInjection(corrupt_probability=0.15, drop_probability=0.1,
+                            garbage_probability=0.2)
+    with FirmwareEmulator(seed=1, faults=faults) as emu:
+        with backend_for(emu) as backend:
+            samples = stream(backend, 50, voltage_v=0.0)
+            diag = backend.diagnostics()
+    seqs = np.array([s.seq for s in samples])
+    assert (np.diff(seqs) >= 1).all()
+    assert diag["missed_ticks"] == seqs[-1] - seqs[0] + 1 - len(seqs)
+    assert diag["missed_ticks"] > 0 and diag["parser"]["crc_errors"] + \
+        diag["parser"]["bad_length"] + diag["parser"]["unknown_type"] > 0
+    assert all(np.isfinite(s.state).all() and np.abs(s.velocities_rad_s).max() < 5.0
+               for s in samples)                     # gaps do not fake velocity spikes
+
+
+def test_safety_trips_leave_zero_volts_on_the_device(emulator):
+    with SafeBackend(backend_for(emulator), SafetyLayer(SafetyConfig())) as bridge:
+        tick = bridge.tick(0.2)
+        assert bridge.command(9.0) == (0.0, OVER_VOLTAGE)
+        ticks = [bridge.tick(0.2) for _ in range(3)]
+        assert ticks[-1].sample.applied_voltage_v == 0.0
+        trip = None
+        for _ in range(150):                           # drive the rotor out to the limit
+            bridge.command(-3.0)
+            tick = bridge.tick(0.2)
+            if tick.trip:
+                trip = tick
+                break
+        assert trip is not None and trip.trip == ROTOR_LIMIT and trip.voltage_v == 0.0
+        for _ in range(3):
+            bridge.command(-3.0)                       # the policy keeps asking: refused
+            tick = bridge.tick(0.2)
+        assert tick.voltage_v == 0.0 and tick.sample.applied_voltage_v == 0.0
+        assert emulator.output_voltage_v == 0.0
+
+
+@pytest.mark.parametrize("exit_path", ["close", "context_exception", "del"])
+def test_every_shutdown_path_commands_zero_volts(emulator, exit_path):
+    # A long watchdog: a 0 V output within 0.5 s can only come from an explicit command.
+    backend = backend_for(emulator, watchdog_ms=5000)
+    if exit_path == "context_exception":
+        with pytest.raises(RuntimeError):
+            with backend:
+                stream(backend, 5, voltage_v=2.0)
+                assert wait_until(lambda: emulator.output_voltage_v == 2.0)
+                raise RuntimeError("the learner crashed")
+    else:
+        backend.open()
+        stream(backend, 5, voltage_v=2.0)
+        assert wait_until(lambda: emulator.output_voltage_v == 2.0)
+        if exit_path == "close":
+            backend.close()
+            backend.close()                            # twice is harmless
+        else:
+            del backend
+            gc.collect()
+    assert wait_until(lambda: emulator.output_voltage_v == 0.0, 0.5)
+    assert not emulator.watchdog_tripped
+
+
+def test_cli_prints_the_pty_path_and_refuses_without_pty(capsys):
+    assert main(["--pty", "--duration-s", "0.3"]) == 0
+    out = capsys.readouterr().out
+    assert "open /" in out and "protocol v1" in out
+    assert main([]) == 2
+    assert "--pty" in capsys.readouterr().err
