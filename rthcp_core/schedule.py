@@ -1,0 +1,220 @@
+"""The RT-HCP learning schedule (paper Sec. IV-B), independent of where the data comes from.
+
+``Learner`` owns the replay buffers, the dynamics model and the TD3 agent, and decides when
+to update what. The headless runner feeds it transitions tick by tick; the ROS learner node
+feeds it transitions read from recorded bags. Both call the same three hooks:
+
+* ``after_step``      - online TD3 updates on real data (the paper's "every decision" update);
+* ``between_episodes`` - every N steps refit the model on D_real, then refine pi on imagined
+  rollouts in D_im (offline: done while the robot is reset, never mid-episode);
+* ``checkpoint_payload`` / ``load_payload`` - everything needed to resume.
+"""
+from __future__ import annotations
+
+import logging
+import time
+from dataclasses import dataclass, field
+
+import numpy as np
+import torch
+
+from rthcp_core import task as task_fn
+from rthcp_core.config import RunConfig, to_dict
+from rthcp_core.model import fit_model, make_model
+from rthcp_core.replay import ReplayBuffer
+from rthcp_core.td3 import TD3Agent
+
+log = logging.getLogger(__name__)
+
+CHECKPOINT_FORMAT = "rthcp-learner-1"
+
+
+@dataclass
+class LearnerStats:
+    """Counters the runner prints and the ROS learner publishes on /diagnostics."""
+
+    real_transitions: int = 0
+    imagined_transitions: int = 0
+    td3_updates: int = 0
+    model_fits: int = 0
+    imagination_rounds: int = 0
+    last_critic_loss: float = float("nan")
+    last_actor_loss: float = float("nan")
+    last_model_loss: float = float("nan")
+    update_seconds: float = 0.0
+    version: int = 0                      # bumps whenever the planning networks change
+    history: list = field(default_factory=list)
+
+
+def _due(step: int, last_step: int, every: int) -> bool:
+    """Never done yet (last_step < 0), or ``every`` steps have passed since it was."""
+    return last_step < 0 or step - last_step >= every
+
+
+class Learner:
+    """Model + TD3 + buffers + the schedule that trains them."""
+
+    def __init__(self, config: RunConfig, capacity: int | None = None):
+        self.config = config
+        seed = config.seed
+        self.rng = np.random.default_rng(seed + 1)
+        self.generator = torch.Generator().manual_seed(seed + 2)
+        torch.manual_seed(seed)
+        capacity = capacity or max(config.schedule.total_steps + 1000, 10_000)
+        self.real = ReplayBuffer(capacity)
+        self.imagined = ReplayBuffer(max(capacity,
+                                         config.schedule.imagination_rollouts
+                                         * config.schedule.imagination_horizon * 20))
+        self.model = make_model(config.model, config.physics, config.task)
+        self.agent = TD3Agent(config.td3, seed)
+        self.stats = LearnerStats()
+        self._last_fit_step = -1
+        self._last_imagination_step = -1
+        self._episode_id = 0
+
+    @property
+    def uses_model(self) -> bool:
+        return self.config.algorithm == "rthcp"
+
+    # ------------------------------------------------------------------ data
+    def observe(self, state, action: float, reward: float, next_state, terminated: bool,
+                episode_id: int) -> None:
+        self.real.add(state, action, reward, next_state, terminated, episode_id)
+        self.stats.real_transitions = len(self.real)
+
+    def exploration_std(self, step: int) -> float:
+        return self.agent.exploration_std(step)
+
+    # ------------------------------------------------------------------ schedule hooks
+    def after_step(self, step: int) -> int:
+        """TD3 updates on real data once enough is stored; returns how many were done."""
+        sched = self.config.schedule
+        if len(self.real) < max(sched.learning_starts, self.config.td3.batch_size):
+            return 0
+        t0 = time.perf_counter()
+        for _ in range(sched.updates_per_step):
+            self._td3_update(self.real)
+        self.stats.update_seconds += time.perf_counter() - t0
+        self.stats.version += 1
+        return sched.updates_per_step
+
+    def between_episodes(self, step: int) -> bool:
+        """Model refit and imagination when due; True if the planning networks changed."""
+        if not self.uses_model:
+            return False
+        sched = self.config.schedule
+        changed = False
+        if (len(self.real) >= sched.model_fit_first
+                and _due(step, self._last_fit_step, sched.model_fit_every)):
+            self.fit_model()
+            self._last_fit_step = step
+            changed = True
+        if (self._last_fit_step >= 0 and sched.imagination_updates > 0
+                and len(self.real) >= sched.learning_starts
+                and _due(step, self._last_imagination_step, sched.imagination_every)):
+            self.imagine_and_refine()
+            self._last_imagination_step = step
+            changed = True
+        if changed:
+            self.stats.version += 1
+        return changed
+
+    # ------------------------------------------------------------------ pieces
+    def _td3_update(self, buffer: ReplayBuffer) -> None:
+        batch = buffer.sample(self.config.td3.batch_size, self.rng)
+        losses = self.agent.update(batch)
+        self.stats.td3_updates += 1
+        self.stats.last_critic_loss = float(losses.get("critic_loss", float("nan")))
+        if "actor_loss" in losses:
+            self.stats.last_actor_loss = float(losses["actor_loss"])
+
+    def fit_model(self) -> dict:
+        t0 = time.perf_counter()
+        data = self.real.arrays()
+        result = fit_model(self.model, data["state"], data["action"], data["next_state"],
+                           self.config.model, episode_id=data["episode_id"],
+                           generator=self.generator)
+        self.stats.model_fits += 1
+        self.stats.last_model_loss = float(result.get("loss", float("nan")))
+        self.stats.update_seconds += time.perf_counter() - t0
+        log.info("model refit %d on %d transitions: %s (%.1f s)", self.stats.model_fits,
+                 len(self.real), result, time.perf_counter() - t0)
+        return result
+
+    @torch.no_grad()
+    def imagine(self) -> int:
+        """Roll pi (with exploration noise) through the model from real start states."""
+        sched = self.config.schedule
+        task = self.config.task
+        n = min(sched.imagination_rollouts, len(self.real))
+        if n == 0:
+            return 0
+        starts = self.real.arrays()["state"][self.rng.integers(0, len(self.real), size=n)]
+        state = torch.as_tensor(starts, dtype=torch.float32)
+        alive = torch.ones(n, dtype=torch.bool)
+        noise_std = self.config.td3.exploration_noise_end
+        added = 0
+        for _ in range(sched.imagination_horizon):
+            action = self.agent.policy(state)
+            noise = torch.randn(action.shape, generator=self.generator) * noise_std
+            action = (action + noise).clamp(-1.0, 1.0)
+            next_state = self.model.step(state, action)
+            reward = task_fn.reward(next_state, action)  # R(s_{t+1}, a_t), as the twin pays
+            done = task_fn.terminated(next_state, task)
+            finite = torch.isfinite(next_state).all(-1)
+            keep = alive & finite
+            if keep.any():
+                idx = keep.nonzero().squeeze(-1)
+                self.imagined.add_batch(state[idx].numpy(), action[idx].numpy(),
+                                        reward[idx].numpy(), next_state[idx].numpy(),
+                                        done[idx].numpy(), np.full(len(idx), -1))
+                added += len(idx)
+            alive = keep & ~done
+            state = torch.where(alive[:, None], next_state, state)
+            if not alive.any():
+                break
+        self.stats.imagined_transitions = len(self.imagined)
+        return added
+
+    def imagine_and_refine(self) -> None:
+        t0 = time.perf_counter()
+        added = self.imagine()
+        if len(self.imagined) >= self.config.td3.batch_size:
+            for _ in range(self.config.schedule.imagination_updates):
+                self._td3_update(self.imagined)
+        self.stats.imagination_rounds += 1
+        self.stats.update_seconds += time.perf_counter() - t0
+        log.info("imagination round %d: +%d transitions, %d updates (%.1f s)",
+                 self.stats.imagination_rounds, added,
+                 self.config.schedule.imagination_updates, time.perf_counter() - t0)
+
+    # ------------------------------------------------------------------ checkpoints
+    def checkpoint_payload(self, step: int, episode: int) -> dict:
+        return {
+            "format": CHECKPOINT_FORMAT,
+            "config": to_dict(self.config),
+            "model": self.model.state_dict(),
+            "agent": self.agent.state_dict(),
+            "replay": self.real.state_dict(),
+            "meta": {"step": int(step), "episode": int(episode),
+                     "version": int(self.stats.version),
+                     "algorithm": self.config.algorithm,
+                     "last_fit_step": int(self._last_fit_step),
+                     "last_imagination_step": int(self._last_imagination_step)},
+        }
+
+    def load_payload(self, payload: dict, with_replay: bool = True) -> dict:
+        """Restore networks (and data); returns the payload's meta. Raises on a mismatch."""
+        if payload.get("format") != CHECKPOINT_FORMAT:
+            raise ValueError(f"checkpoint format {payload.get('format')!r}: "
+                             f"expected {CHECKPOINT_FORMAT!r}")
+        self.model.load_state_dict(payload["model"])
+        self.agent.load_state_dict(payload["agent"])
+        meta = payload["meta"]
+        if with_replay and "replay" in payload:
+            self.real.load_state_dict(payload["replay"])
+            self.stats.real_transitions = len(self.real)
+        self._last_fit_step = int(meta.get("last_fit_step", -1))
+        self._last_imagination_step = int(meta.get("last_imagination_step", -1))
+        self.stats.version = int(meta.get("version", 0))
+        return meta

@@ -1,0 +1,95 @@
+"""The RT-HCP learning schedule: when it updates what, imagination, and resume."""
+import dataclasses
+
+import numpy as np
+import torch
+
+from rthcp_core.checkpoint import load_checkpoint, save_checkpoint
+from rthcp_core.config import ModelConfig, RunConfig, ScheduleConfig, TD3Config
+from rthcp_core.schedule import Learner
+from rthcp_core.twin import FurutaTwinEnv
+
+
+def _config(**schedule):
+    sched = dict(total_steps=2000, learning_starts=300, model_fit_first=300,
+                 model_fit_every=400, imagination_every=400, imagination_rollouts=64,
+                 imagination_horizon=5, imagination_updates=20)
+    sched.update(schedule)
+    return RunConfig(schedule=ScheduleConfig(**sched),
+                     td3=TD3Config(hidden_sizes=[32, 32], batch_size=64),
+                     model=ModelConfig(max_fit_steps=50))
+
+
+def _fill(learner, steps, seed=0):
+    env = FurutaTwinEnv(learner.config.task, learner.config.physics, learner.config.twin)
+    rng = np.random.default_rng(seed)
+    obs, _ = env.reset(seed=seed)
+    episode = 0
+    for _ in range(steps):
+        action = float(rng.uniform(-1, 1))
+        nxt, reward, term, trunc, _ = env.step(np.array([action], np.float32))
+        learner.observe(obs, action, reward, nxt, term, episode)
+        obs = nxt
+        if term or trunc:
+            episode += 1
+            obs, _ = env.reset(seed=seed + episode)
+
+
+def test_no_td3_update_before_learning_starts():
+    learner = Learner(_config())
+    _fill(learner, 200)
+    assert learner.after_step(200) == 0
+    _fill(learner, 150, seed=1)
+    assert learner.after_step(350) == learner.config.schedule.updates_per_step
+    assert learner.stats.td3_updates == 1
+
+
+def test_model_refit_and_imagination_are_due_by_steps():
+    learner = Learner(_config())
+    _fill(learner, 350)
+    assert learner.between_episodes(350)                 # first fit (>= model_fit_first)
+    assert learner.stats.model_fits == 1 and learner.stats.imagination_rounds == 1
+    assert learner.stats.imagined_transitions > 0
+    assert not learner.between_episodes(500)             # nothing due yet
+    assert learner.between_episodes(760)                 # 410 steps after the first fit
+    assert learner.stats.model_fits == 2
+
+
+def test_imagined_transitions_come_from_the_model():
+    learner = Learner(_config())
+    _fill(learner, 350)
+    learner.fit_model()
+    learner.imagine()
+    data = learner.imagined.arrays()
+    with torch.no_grad():
+        predicted = learner.model.step(torch.as_tensor(data["state"], dtype=torch.float32),
+                                       torch.as_tensor(data["action"], dtype=torch.float32))
+    np.testing.assert_allclose(predicted.numpy(), data["next_state"], atol=1e-5)
+    assert (data["episode_id"] == -1).all()
+
+
+def test_td3_baseline_never_fits_a_model():
+    learner = Learner(dataclasses.replace(_config(), algorithm="td3"))
+    _fill(learner, 400)
+    assert not learner.between_episodes(400)
+    assert learner.stats.model_fits == 0
+
+
+def test_checkpoint_round_trip_resumes_networks_and_data(tmp_path):
+    learner = Learner(_config())
+    _fill(learner, 350)
+    learner.between_episodes(350)
+    path = save_checkpoint(tmp_path / "checkpoint_00000350.pt",
+                           learner.checkpoint_payload(350, 3))
+    restored = Learner(_config())
+    meta = restored.load_payload(load_checkpoint(path))
+    assert meta["step"] == 350 and meta["episode"] == 3
+    assert len(restored.real) == len(learner.real)
+    states = torch.as_tensor(learner.real.arrays()["state"][:16], dtype=torch.float32)
+    torch.testing.assert_close(restored.agent.policy(states), learner.agent.policy(states))
+    actions = torch.zeros(16)
+    with torch.no_grad():
+        torch.testing.assert_close(restored.model.step(states, actions),
+                                   learner.model.step(states, actions))
+    # the schedule continues where it stopped: no refit is due right after resuming
+    assert not restored.between_episodes(360)
