@@ -10,6 +10,7 @@ from __future__ import annotations
 
 import atexit
 import select
+import threading
 import time
 import weakref
 from collections import Counter, deque
@@ -174,13 +175,15 @@ class SafeBackend:
 
     ``tick`` reads one state, checks it, and writes the voltage the safety layer allows;
     commands are timed out in device ticks. No state within the timeout: nothing is
-    written and the firmware watchdog takes over.
+    written and the firmware watchdog takes over. ``command`` may come from another
+    thread (a subscription callback) than ``tick``.
     """
 
     def __init__(self, backend: Backend, safety: SafetyLayer | None = None):
         self.backend = backend
         self.safety = safety if safety is not None else SafetyLayer()
         self._tick = 0
+        self._lock = threading.Lock()
 
     def __enter__(self) -> "SafeBackend":
         self.open()
@@ -196,19 +199,22 @@ class SafeBackend:
         self.backend.close()
 
     def reset(self, seed: int | None = None) -> bool:
-        self.safety.clear_command()
+        with self._lock:
+            self.safety.clear_command()
         return self.backend.reset(seed)
 
     def command(self, voltage_v: float, homing: bool = False) -> tuple[float, str | None]:
-        return self.safety.filter_command(voltage_v, self._tick, homing)
+        with self._lock:
+            return self.safety.filter_command(voltage_v, self._tick, homing)
 
     def tick(self, timeout_s: float) -> Tick | None:
         sample = self.backend.read(timeout_s)
         if sample is None:
             return None
-        self._tick = sample.seq
-        trip = self.safety.check_state(sample.angles_rad, sample.velocities_rad_s)
-        voltage_v, reason = self.safety.output(sample.seq)
+        with self._lock:
+            self._tick = sample.seq
+            trip = self.safety.check_state(sample.angles_rad, sample.velocities_rad_s)
+            voltage_v, reason = self.safety.output(sample.seq)
         self.backend.write(voltage_v)
         return Tick(sample, trip, voltage_v, reason)
 

@@ -170,7 +170,8 @@ class FirmwareEmulator:
         self._obs = np.asarray(obs, dtype=float)
         self._t0 = time.monotonic()
         f = self.faults
-        self._next_disconnect = self._t0 + f.disconnect_every_s if f.disconnect_every_s else math.inf
+        self._next_disconnect = (self._t0 + f.disconnect_every_s if f.disconnect_every_s
+                                 else math.inf)
         self._next_stall = self._t0 + f.stall_every_s if f.stall_every_s else math.inf
         self._open_pty()
         self._ready.set()
@@ -508,14 +509,17 @@ def run_emulator(args: argparse.Namespace) -> int:
           f"{1.0 / emulator.period_s:.0f} Hz; open {emulator.port} (Ctrl-C to stop)",
           flush=True)
     stop = threading.Event()
+    timer = threading.Timer(args.duration_s, stop.set)
+    timer.daemon = True
     if args.duration_s > 0:
-        threading.Timer(args.duration_s, stop.set).start()
+        timer.start()
     try:
         emulator.run(stop)
     except KeyboardInterrupt:
         pass
     finally:
         stop.set()
+        timer.cancel()
         if args.send_log and emulator.send_times is not None:
             Path(args.send_log).write_text("".join(
                 f"{seq} {t!r}\n" for seq, t in emulator.send_times.items()))

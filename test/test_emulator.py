@@ -10,7 +10,6 @@ import time
 import numpy as np
 import pytest
 
-from rthcp_core import protocol as proto
 from rthcp_core.backends import (DeviceError, ProtocolVersionError, SafeBackend,
                                  SerialBackend)
 from rthcp_core.config import SafetyConfig, SerialConfig
