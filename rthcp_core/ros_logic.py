@@ -502,9 +502,12 @@ class BridgeParams:
     max_episodes: int = 0                # stop publishing after this many episodes (0 = never)
     eval_every: int = 5                  # every N-th episode is a noise-free evaluation (0 never)
     realtime_priority: int = 0           # SCHED_FIFO priority of the tick thread (0 = normal)
+    wait_for_subscribers: int = 0        # hold the first tick until joint states have this many
     diagnostics_period_s: float = 1.0    # /diagnostics publication period
 
     def __post_init__(self) -> None:
+        _require(self.wait_for_subscribers >= 0, "wait_for_subscribers",
+                 self.wait_for_subscribers, "must be >= 0")
         _require(self.backend in ("sim", "serial"), "backend", self.backend,
                  "must be 'sim' or 'serial'")
         _require(self.max_episodes >= 0, "max_episodes", self.max_episodes, "must be >= 0")

@@ -138,6 +138,16 @@ class BridgeNode(Node):
             except (PermissionError, OSError) as err:
                 self.get_logger().warning(f"realtime_priority {priority}: not granted ({err})")
         sim = self.params.backend == "sim"
+        wanted = self.params.wait_for_subscribers
+        if wanted:
+            self.get_logger().info(f"waiting for {wanted} subscribers of {common.JOINT_STATES}")
+            while (self.state_pub.get_subscription_count() < wanted
+                   and not self._stop.is_set()):
+                time.sleep(0.05)
+            time.sleep(0.5)   # discovery is mutual: give the subscribers time to match too
+            if sim:           # the twin's episode starts now, not at construction
+                with self._lock:
+                    self.backend.reset(self._episode_seed(0))
         next_s = time.monotonic()
         try:
             while not self._stop.is_set():

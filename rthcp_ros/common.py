@@ -100,7 +100,7 @@ def declare_node_parameters(node: Node, params_cls: type, run_sections: Sequence
     """
     node_values = declare_dataclass(node, params_cls())
     params = from_dict(params_cls, node_values, params_cls.__name__)
-    base = load_config(params.run_config or None)
+    base = load_config(getattr(params, "run_config", "") or None)
     exposed = {}
     known = set(flatten(params_cls()))
     for section in run_sections:
