@@ -15,7 +15,7 @@ from rthcp_core.backends import (DeviceError, ProtocolVersionError, SafeBackend,
 from rthcp_core.config import SafetyConfig, SerialConfig
 from rthcp_core.emulator import FaultInjection, FirmwareEmulator, main
 from rthcp_core.protocol import StatusFlag
-from rthcp_core.safety import OVER_VOLTAGE, ROTOR_LIMIT, SafetyLayer
+from rthcp_core.safety import OVER_VOLTAGE, ROTOR_LIMIT, HomingRoutine, SafetyLayer
 
 
 @pytest.fixture
@@ -183,11 +183,39 @@ def test_safety_trips_leave_zero_volts_on_the_device(emulator):
         assert emulator.output_voltage_v == 0.0
 
 
-@pytest.mark.parametrize("exit_path", ["close", "context_exception", "del"])
+def test_homing_through_the_safety_layer_brings_a_tripped_rotor_home():
+    config = SafetyConfig()
+    with FirmwareEmulator(initial_state=[1.95, 0.2, 0.0, 0.0]) as emu:
+        with SafeBackend(backend_for(emu), SafetyLayer(config)) as bridge:
+            homing = HomingRoutine(config)
+            tick = bridge.tick(0.2)
+            assert tick.trip == ROTOR_LIMIT                    # starts beyond the limit
+            for _ in range(400):
+                step = homing.step(tick.sample.angles_rad, tick.sample.velocities_rad_s)
+                bridge.command(step.voltage_v, homing=True)
+                tick = bridge.tick(0.2)
+                if step.done:
+                    break
+    assert homing.succeeded, homing.phase
+    assert tick.trip is None and abs(tick.sample.angles_rad[0]) < config.homing_tolerance_rad
+
+
+@pytest.mark.parametrize("exit_path", ["close", "context_exception", "del", "read_exception"])
 def test_every_shutdown_path_commands_zero_volts(emulator, exit_path):
     # A long watchdog: a 0 V output within 0.5 s can only come from an explicit command.
     backend = backend_for(emulator, watchdog_ms=5000)
-    if exit_path == "context_exception":
+    if exit_path == "read_exception":
+        backend.open()
+        stream(backend, 5, voltage_v=2.0)
+        assert wait_until(lambda: emulator.output_voltage_v == 2.0)
+
+        def broken(size):
+            raise RuntimeError("a bug below read()")
+        backend._port.read = broken
+        with pytest.raises(RuntimeError, match="a bug"):
+            while True:
+                backend.read(0.2)
+    elif exit_path == "context_exception":
         with pytest.raises(RuntimeError):
             with backend:
                 stream(backend, 5, voltage_v=2.0)
