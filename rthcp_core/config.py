@@ -136,7 +136,7 @@ class ModelConfig:
     kind: str = "hybrid"                 # "hybrid" | "mlp"
     hidden_units: int = 16
     hidden_layers: int = 4
-    prior_substeps: int = 2              # semi-implicit Euler substeps of the prior per tick
+    prior_substeps: int = 1              # RK4 steps of the prior per control period
     learning_rate: float = 1e-3
     batch_size: int = 256
     fit_epochs: int = 30                 # passes over the real data per refit (capped below)
@@ -199,8 +199,11 @@ class PlannerConfig:
     warm_start: bool = True          # start from the previous plan's mean, shifted
     dtype: str = "float32"           # "float32" | "bfloat16" (autocast for the networks)
     threads: int = 1                 # torch intra-op threads while planning
+    torch_compile: bool = False      # torch.compile the plan when built (optional; needs g++)
 
     def __post_init__(self) -> None:
+        _require(isinstance(self.torch_compile, bool), "PlannerConfig.torch_compile",
+                 self.torch_compile, "must be true or false")
         _positive(self, "population", "iterations", "horizon", "elites", "temperature",
                   "init_std", "threads")
         _non_negative(self, "policy_samples", "min_std", "policy_noise_std")

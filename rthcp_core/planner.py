@@ -1,0 +1,325 @@
+"""RT-HCP hybrid planner: CEM over a physics-informed model, seeded by pi, with d-step MPC.
+
+``plan`` is one function of tensors (the TD-MPC2 shape): predict the start state s_{k+d} by
+rolling the model through the d actions still pending, then run CEM over H^p actions from
+there. A share of the population is pi rolled through the model (with small noise); the
+rest is drawn from a Gaussian refitted on the softmax-weighted elites. A sequence scores
+
+    G = sum_t gamma^t r_t + gamma^H min(Q1, Q2)(s_H, pi(s_H)),   r_t = task.reward(s_{t+1}, a_t)
+
+``r_t`` is what the environment pays for the transition (s_t, a_t) -> s_{t+1} (the project's
+reward convention, task.reward), which is also what the critics were trained on, so the
+bootstrap completes the same sum. A trajectory that crosses the rotor limit is paid for the
+transition that crossed it, then nothing, and gets no bootstrap.
+
+Speed is the point of this module (the plan must fit inside d control periods), and at
+these sizes every torch op costs about a microsecond of dispatch whatever its size, so the
+work is arranged by op count:
+
+* pi's share of the population does not depend on the CEM distribution, so it is rolled out
+  and scored once per plan, in the same model calls as the first iteration's samples; later
+  iterations only re-draw, re-roll and re-score the Gaussian share;
+* rewards, terminations, masks and discounting run once per iteration on the whole [H, N]
+  trajectory, not once per step; no host sync inside the loops;
+* the rollout-and-score kernels are pure functions of tensors, so ``cfg.compile`` can hand
+  them to ``torch.compile`` unchanged (compiled once, when the planner is built).
+
+What is returned is the best sequence scored, not the weighted mean: it is a trajectory the
+model actually evaluated, so its predicted return is known, and the mean of a multi-modal
+elite set (swing left / swing right) can be a sequence no sample scored well. One pi rollout
+is noise-free, so the returned plan never scores below pi's own. The refitted mean is
+returned too, for the next plan's warm start.
+"""
+from __future__ import annotations
+
+import contextlib
+from dataclasses import dataclass
+from typing import Any, Callable, Protocol
+
+import numpy as np
+import torch
+
+from rthcp_core import task as task_fn
+from rthcp_core.config import PlannerConfig, TaskConfig
+from rthcp_core.validation import InvalidInput, require_finite
+
+
+class DynamicsModel(Protocol):
+    def step(self, state: torch.Tensor, action: torch.Tensor) -> torch.Tensor:
+        """state [B, 4], normalised action [B] -> next state [B, 4]."""
+
+
+Actor = Callable[[torch.Tensor], torch.Tensor]                  # features [B, 6] -> [B, 1]
+Critic = Callable[[torch.Tensor, torch.Tensor], torch.Tensor]   # (features, [B, 1]) -> [B, 1]
+
+
+@dataclass(frozen=True)
+class PlanResult:
+    """One decision: actions for ticks k+d ... k+d+H^p-1 and what the planner believed."""
+
+    actions: np.ndarray          # [H^p] normalised, in [-1, 1]: the best sequence scored
+    start_state: np.ndarray      # [4] predicted s_{k+d}, the state the actions start from
+    mean: np.ndarray             # [H^p] final CEM mean (the next plan's warm start)
+    predicted_return: float      # model-predicted G of ``actions``
+    elite_return: float          # mean G of the last iteration's elites
+
+
+@dataclass(frozen=True)
+class _Nets:
+    """What the kernels evaluate besides the model (one argument keeps them compilable)."""
+
+    actor: Actor
+    critic1: Critic
+    critic2: Critic
+    bfloat16: bool
+
+
+def _autocast(nets: _Nets):
+    """bf16 autocast for the actor/critics only; the model and the reward stay fp32."""
+    if nets.bfloat16:
+        return torch.autocast("cpu", dtype=torch.bfloat16)
+    return contextlib.nullcontext()
+
+
+def _policy(nets: _Nets, states: torch.Tensor) -> torch.Tensor:
+    with _autocast(nets):
+        return nets.actor(task_fn.features(states)).reshape(-1).float()
+
+
+def _terminal_value(nets: _Nets, states: torch.Tensor) -> torch.Tensor:
+    """min(Q1, Q2)(s, pi(s)) [n]."""
+    with _autocast(nets):
+        feats = task_fn.features(states)
+        act = nets.actor(feats)
+        q = torch.minimum(nets.critic1(feats, act), nets.critic2(feats, act))
+    return q.reshape(-1).float()
+
+
+def _score(next_states: torch.Tensor, actions: torch.Tensor, nets: _Nets,
+           discounts: torch.Tensor, gamma_h: float, task: TaskConfig) -> torch.Tensor:
+    """G [n] of trajectories s_1..s_H [H, n, 4] under actions a_0..a_{H-1} [H, n]."""
+    rewards = task_fn.reward(next_states, actions)                      # r_t, [H, n]
+    alive = task_fn.terminated(next_states, task).logical_not_().cumprod(0)   # s_1..s_t ok
+    if rewards.shape[0] > 1:
+        rewards[1:].mul_(alive[:-1])           # r_t counts if s_1..s_{t-1} are in bounds
+    returns = discounts @ rewards
+    return torch.addcmul(returns, alive[-1], _terminal_value(nets, next_states[-1]),
+                         value=gamma_h)
+
+
+def _rollout_with_policy(start: torch.Tensor, cem_actions: torch.Tensor,
+                         policy_noise: torch.Tensor, model: DynamicsModel, nets: _Nets,
+                         discounts: torch.Tensor, gamma_h: float, task: TaskConfig
+                         ) -> tuple[torch.Tensor, torch.Tensor]:
+    """First iteration: pi's share (rows [:n_pi]) and the Gaussian share in one batch.
+
+    Returns (actions [H, P], G [P]); pi's actions are chosen step by step as it goes.
+    """
+    horizon, n_pi = policy_noise.shape
+    state = start.expand(n_pi + cem_actions.shape[1], 4)
+    states, actions = [], []
+    for t in range(horizon):
+        a_pi = (_policy(nets, state[:n_pi]) + policy_noise[t]).clamp_(-1.0, 1.0)
+        action = torch.cat((a_pi, cem_actions[t]))
+        state = model.step(state, action)
+        states.append(state)
+        actions.append(action)
+    actions_t = torch.stack(actions)
+    return actions_t, _score(torch.stack(states), actions_t, nets, discounts, gamma_h, task)
+
+
+def _rollout(start: torch.Tensor, actions: torch.Tensor, model: DynamicsModel, nets: _Nets,
+             discounts: torch.Tensor, gamma_h: float, task: TaskConfig) -> torch.Tensor:
+    """G [n] of open-loop sequences actions [H, n] from ``start``."""
+    state = start.expand(actions.shape[1], 4)
+    states = []
+    for t in range(actions.shape[0]):
+        state = model.step(state, actions[t])
+        states.append(state)
+    return _score(torch.stack(states), actions, nets, discounts, gamma_h, task)
+
+
+def predict_start_state(state: torch.Tensor, pending_actions: torch.Tensor,
+                        model: DynamicsModel) -> torch.Tensor:
+    """d-step bookkeeping: s_{k+d} = the model rolled from s_k through the d pending actions."""
+    s = state.reshape(1, 4)
+    for i in range(pending_actions.shape[0]):
+        s = model.step(s, pending_actions[i:i + 1])
+    return s.reshape(4)
+
+
+def shifted_mean(previous_mean: Any, shift: int, horizon: int) -> torch.Tensor:
+    """Warm start: the previous mean advanced by the ticks between the two start states.
+
+    The tail the previous plan did not cover starts at 0 (no preference).
+    """
+    mean = torch.zeros(horizon)
+    if previous_mean is None:
+        return mean
+    prev = torch.as_tensor(np.asarray(previous_mean), dtype=torch.float32).reshape(-1)
+    keep = min(prev.shape[0] - shift, horizon)
+    if keep > 0:
+        mean[:keep] = prev[shift:shift + keep]
+    return mean
+
+
+def _cem(state: torch.Tensor, pending: torch.Tensor, mean: torch.Tensor, noise: torch.Tensor,
+         policy_noise: torch.Tensor, model: DynamicsModel, nets: _Nets, cfg: PlannerConfig,
+         task: TaskConfig) -> tuple[torch.Tensor, ...]:
+    """The whole decision on tensors, all randomness drawn beforehand (so it compiles).
+
+    ``noise`` [I, H, P - n_pi] and ``policy_noise`` [H, n_pi] are standard normal.
+    Returns (best actions [H], start state [4], final mean [H], best G, mean elite G).
+    """
+    iterations, horizon, n_cem = noise.shape
+    n_pi = policy_noise.shape[1]
+    discounts = cfg.gamma ** torch.arange(horizon, dtype=torch.float32)
+    gamma_h = cfg.gamma ** horizon
+
+    # (1) d-step: the state the new plan starts from
+    start = predict_start_state(state, pending, model)
+
+    # (2) CEM; rows [:n_pi] are pi's share (fixed after iteration 1), [n_pi:] Gaussian
+    std = torch.full_like(mean, cfg.init_std)
+    policy_noise = policy_noise * cfg.policy_noise_std
+    if n_pi:
+        policy_noise[:, 0] = 0.0              # one pure-pi rollout: G(plan) >= G(pi)
+    best_returns, best_actions = [], []
+    for it in range(iterations):
+        cem_actions = torch.addcmul(mean.unsqueeze(1), std.unsqueeze(1), noise[it]) \
+            .clamp_(-1.0, 1.0)
+        if it == 0 and n_pi:
+            actions, returns = _rollout_with_policy(start, cem_actions, policy_noise, model,
+                                                    nets, discounts, gamma_h, task)
+        elif it == 0:
+            actions = cem_actions
+            returns = _rollout(start, cem_actions, model, nets, discounts, gamma_h, task)
+        else:                                 # pi's share is unchanged: not re-scored
+            actions = torch.cat((actions[:, :n_pi], cem_actions), 1)
+            returns = torch.cat((returns[:n_pi], _rollout(start, cem_actions, model, nets,
+                                                          discounts, gamma_h, task)))
+        elite_returns, elite_idx = torch.topk(returns, cfg.elites)      # sorted, best first
+        elite_actions = actions.index_select(1, elite_idx)              # [H, K]
+        weights = torch.softmax(elite_returns * cfg.temperature, 0)
+        mean = elite_actions @ weights
+        std = ((elite_actions - mean.unsqueeze(1)).square_() @ weights).sqrt_() \
+            .clamp_min_(cfg.min_std)
+        best_returns.append(elite_returns[0])
+        best_actions.append(elite_actions[:, 0])
+        if n_cem == 0:
+            break                             # nothing left to re-draw
+    best_return, best = torch.stack(best_returns).max(0)
+    best_sequence = torch.stack(best_actions).index_select(0, best.unsqueeze(0))[0]
+    return best_sequence, start, mean, best_return, elite_returns.mean()
+
+
+def _checked(name: str, value: Any, shape: tuple[int, ...] | None) -> np.ndarray:
+    if isinstance(value, torch.Tensor):
+        value = value.detach().cpu().numpy()
+    array = np.asarray(value, dtype=np.float32)
+    if shape is not None and array.shape != shape:
+        raise InvalidInput(f"{name} has shape {array.shape}: expected {shape}")
+    if shape is None and array.ndim != 1:
+        raise InvalidInput(f"{name} has shape {array.shape}: expected (d,)")
+    require_finite(name, array)
+    return array
+
+
+def plan(state: Any, pending_actions: Any, model: DynamicsModel, actor: Actor,
+         critic1: Critic, critic2: Critic, cfg: PlannerConfig, task: TaskConfig,
+         generator: torch.Generator, warm_start_mean: Any = None,
+         shift: int | None = None, kernel: Callable[..., Any] = _cem) -> PlanResult:
+    """One RT-HCP decision (call under ``torch.inference_mode``; ``HybridPlanner`` does).
+
+    ``state`` [4] is s_k, ``pending_actions`` [d] the actions the buffer will play at ticks
+    k..k+d-1. ``warm_start_mean`` is the previous plan's ``mean`` (unshifted); it is used
+    when ``cfg.warm_start`` and advanced by ``shift`` ticks, by default max(d, 1): with
+    d-step MPC consecutive plans start d ticks apart (1 when plans are made every tick).
+    NaN/inf in ``state`` or ``pending_actions`` raise InvalidInput naming the argument.
+    """
+    state_t = torch.from_numpy(_checked("state", state, (4,)))
+    pending_t = torch.from_numpy(_checked("pending_actions", pending_actions, None))
+    shift = max(pending_t.shape[0], 1) if shift is None else shift
+    mean = shifted_mean(warm_start_mean if cfg.warm_start else None, shift, cfg.horizon)
+    n_pi = cfg.policy_samples
+    n_cem = cfg.population - n_pi
+    iterations = cfg.iterations if n_cem else 1
+    draws = torch.randn(iterations * cfg.horizon * n_cem + cfg.horizon * n_pi,
+                        generator=generator)
+    split = iterations * cfg.horizon * n_cem
+    noise = draws[:split].view(iterations, cfg.horizon, n_cem)
+    policy_noise = draws[split:].view(cfg.horizon, n_pi)
+    nets = _Nets(actor, critic1, critic2, cfg.dtype == "bfloat16")
+    actions, start, mean, best_return, elite_return = kernel(
+        state_t, pending_t, mean, noise, policy_noise, model, nets, cfg, task)
+    return PlanResult(actions=actions.numpy().astype(np.float64),
+                      start_state=start.numpy().astype(np.float64),
+                      mean=mean.numpy().astype(np.float64),
+                      predicted_return=float(best_return),
+                      elite_return=float(elite_return))
+
+
+def compiled_kernel() -> Callable[..., Any]:
+    """``_cem`` through torch.compile (optional; needs a C++ compiler).
+
+    Inductor fuses the model's element-wise ops and, with its C++ wrapper, launches the
+    ~600 kernels of a plan without a Python call each. Parameters stay graph inputs (no
+    freezing), so in-place TD3 / model updates are seen by the next plan. Compiling takes
+    tens of seconds per shape, paid on the first plan (``HybridPlanner.warmup``).
+    """
+    return torch.compile(_cem, dynamic=False, options={"cpp_wrapper": True})
+
+
+class HybridPlanner:
+    """The stateful planner the ROS planner node and the headless runner share.
+
+    Keeps the warm-start mean and the sampling generator between decisions; networks are
+    swapped between decisions with ``set_networks`` (a refit never lands mid-plan).
+    """
+
+    def __init__(self, model: DynamicsModel, agent: Any, cfg: PlannerConfig,
+                 task: TaskConfig, seed: int) -> None:
+        self.cfg = cfg
+        self.task = task
+        self.seed = seed
+        self.generator = torch.Generator().manual_seed(seed)
+        self.model = model
+        self.agent = agent
+        self._previous_mean: np.ndarray | None = None
+        # compiled lazily: the first plan for each number of pending actions d compiles
+        self._kernel = compiled_kernel() if cfg.torch_compile else _cem
+
+    def warmup(self, pending_steps: int) -> None:
+        """One throw-away plan with d = ``pending_steps`` (with ``cfg.torch_compile`` this is
+        where compilation is paid, before any control loop); the generator and the warm
+        start are restored, so results do not depend on whether it ran."""
+        generator_state = self.generator.get_state()
+        self.plan(np.zeros(4), np.zeros(pending_steps))
+        self.generator.set_state(generator_state)
+        self._previous_mean = None
+
+    def set_networks(self, model: DynamicsModel, agent: Any) -> None:
+        """Plan with new model / agent weights from the next decision on."""
+        self.model = model
+        self.agent = agent
+
+    def reset(self) -> None:
+        """Forget the warm start (a new episode: the previous plan says nothing about it)."""
+        self._previous_mean = None
+
+    def plan(self, state: Any, pending_actions: Any) -> PlanResult:
+        """Plan from s_k with the d actions pending; NaN/inf is refused before any work."""
+        threads = torch.get_num_threads()
+        if threads != self.cfg.threads:
+            torch.set_num_threads(self.cfg.threads)
+        try:
+            with torch.inference_mode():
+                result = plan(state, pending_actions, self.model, self.agent.actor,
+                              self.agent.critic1, self.agent.critic2, self.cfg, self.task,
+                              self.generator, warm_start_mean=self._previous_mean,
+                              kernel=self._kernel)
+        finally:
+            if threads != self.cfg.threads:
+                torch.set_num_threads(threads)
+        self._previous_mean = result.mean
+        return result
