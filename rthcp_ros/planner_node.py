@@ -222,6 +222,7 @@ class PlannerNode(Node):
             with self._cond:
                 self._staged = (model, agent, int(meta.get("version", 0)),
                                 int(meta.get("step", 0)), path)
+                self._cond.notify()
 
     def _swap_if_staged(self) -> None:
         with self._cond:
@@ -241,12 +242,15 @@ class PlannerNode(Node):
     def _work(self) -> None:
         while not self._stop.is_set():
             with self._cond:
-                while self._job is None and not self._stop.is_set():
+                while self._job is None and self._staged is None and not self._stop.is_set():
                     self._cond.wait(0.5)
                 if self._stop.is_set():
                     return
                 job, self._job = self._job, None
                 reset, self._reset_warm_start = self._reset_warm_start, False
+            if job is None:                  # idle: new weights can go in right away
+                self._swap_if_staged()
+                continue
             try:
                 self._decide(job, reset)
             except Exception as err:  # noqa: BLE001 - log, keep the node alive, no plan sent

@@ -1,0 +1,257 @@
+"""learner: recorded bags in, checkpoints out; the RT-HCP updates run beside the control loop.
+
+A worker thread scans ``bag_dir`` (one bag directory, ours or ``ros2 bag record -s mcap``'s,
+or a directory of them) for closed splits, reads /furuta/joint_states and /rthcp/episode
+from each, and cuts transitions with rthcp_core.ros_logic.TransitionBuilder (never across a
+reset). Each new transition is followed by ``Learner.after_step`` (TD3 on real data), each
+finished episode by ``Learner.between_episodes`` (model refit, imagination). New weights
+are written atomically (rthcp_core.checkpoint) and announced on /rthcp/checkpoint as JSON
+{path, version, step}. A truncated or corrupt split is skipped with a warning naming it.
+
+Restart: the newest loadable checkpoint gives the networks and the list of splits already
+learned from; those are read again only to refill the replay buffer (no updates), later
+ones are learned from. The process lowers its own priority (``nice``): the planner and the
+bridge come first on a small machine.
+"""
+from __future__ import annotations
+
+import csv
+import json
+import os
+import sys
+import threading
+import time
+from pathlib import Path
+
+import torch
+from rclpy.node import Node
+from std_msgs.msg import String
+
+from rthcp_core.bag import BagError, decode_episode_event, decode_joint_state, \
+    list_closed_splits, read_split_safely
+from rthcp_core.checkpoint import checkpoint_path, list_checkpoints, load_latest_checkpoint, \
+    save_checkpoint
+from rthcp_core.ros_logic import LearnerParams, TransitionBuilder, joint_state_sample
+from rthcp_core.schedule import Learner
+from rthcp_core.validation import InvalidInput
+from rthcp_ros import common
+
+SUMMARY = "learner: transitions from recorded bags -> model, TD3, imagination -> checkpoints."
+RUN_SECTIONS = ["algorithm", "seed", "torch_threads", "task", "physics", "model", "td3",
+                "schedule"]
+TOPICS = (common.JOINT_STATES, common.EPISODE)
+EPISODE_FIELDS = ["episode", "evaluation", "terminated", "transitions", "return", "step",
+                  "version", "wall_s"]
+
+
+def bag_directories(root: Path) -> list[Path]:
+    """``root`` itself if it is a bag, else its sub-directories that are bags (by name)."""
+    if not root.is_dir():
+        return []
+    if (root / "metadata.yaml").exists() or any(root.glob("*.mcap")):
+        return [root]
+    return sorted(p for p in root.iterdir()
+                  if p.is_dir() and ((p / "metadata.yaml").exists() or any(p.glob("*.mcap"))))
+
+
+class LearnerNode(Node):
+    def __init__(self) -> None:
+        super().__init__("learner")
+        self.params, self.run, _ = common.declare_node_parameters(self, LearnerParams,
+                                                                  RUN_SECTIONS)
+        p = self.params
+        if p.nice:
+            os.nice(p.nice)
+        torch.set_num_threads(self.run.torch_threads)
+        self.bag_root = Path(p.bag_dir)
+        self.checkpoint_dir = Path(p.checkpoint_dir)
+        self.checkpoint_dir.mkdir(parents=True, exist_ok=True)
+        self.learner = Learner(self.run)
+        self.builder = TransitionBuilder(self.run.task)
+        self.processed: set[str] = set()
+        self.learned: set[str] = set()       # splits whose data the networks have seen
+        self.replay_only: set[str] = set()   # from the checkpoint: refill, do not update
+        self.splits_skipped = 0
+        self.states_refused = 0
+        self.episodes = 0
+        self.last_return = {"train": float("nan"), "eval": float("nan")}
+        self.best_eval_return = float("nan")
+        self.announced_version = -1
+        self.announced_path = ""
+        self._last_saved_version = -1
+        self._last_announce = 0.0
+        self._t0 = time.monotonic()
+        self._resume()
+
+        self.checkpoint_pub = self.create_publisher(String, common.CHECKPOINT,
+                                                    common.CHECKPOINT_QOS)
+        self.diagnostics = common.Diagnostics(self, p.diagnostics_period_s, self.collect)
+        self._stop = threading.Event()
+        self._thread = threading.Thread(target=self._work, name="learner-worker", daemon=True)
+        self._thread.start()
+        self.get_logger().info(f"learner watching {self.bag_root}, checkpoints in "
+                               f"{self.checkpoint_dir}, nice +{p.nice}")
+
+    # ---------------------------------------------------------------- resume
+
+    def _resume(self) -> None:
+        found = load_latest_checkpoint(self.checkpoint_dir)
+        if found is None:
+            return
+        path, payload = found
+        meta = self.learner.load_payload(payload, with_replay=False)
+        ros = payload.get("ros") or {}
+        self.replay_only = set(ros.get("learned_splits") or [])
+        self.episodes = int(ros.get("episodes", 0))
+        self._last_saved_version = self.learner.stats.version
+        self.get_logger().info(f"resumed from {path}: version {self.learner.stats.version}, "
+                               f"step {meta.get('step')}, {len(self.replay_only)} splits "
+                               "to re-read for the replay buffer")
+
+    # ---------------------------------------------------------------- worker
+
+    def _work(self) -> None:
+        while not self._stop.is_set():
+            try:
+                progressed = self._poll_once()
+            except Exception as err:  # noqa: BLE001 - log and keep serving
+                self.get_logger().error(f"learner step failed: {type(err).__name__}: {err}")
+                progressed = False
+            self._maybe_checkpoint(force=False)
+            if not progressed:
+                self._stop.wait(self.params.poll_period_s)
+
+    def _new_splits(self) -> list[Path]:
+        splits = []
+        for bag in bag_directories(self.bag_root):
+            try:
+                splits += list_closed_splits(bag, stale_after_s=self.params.stale_split_s)
+            except BagError as err:
+                self.get_logger().warning(f"cannot list {bag}: {err}",
+                                          throttle_duration_sec=10.0)
+        return [s for s in splits if str(s.resolve()) not in self.processed]
+
+    def _poll_once(self) -> bool:
+        splits = self._new_splits()
+        for split in splits:
+            if self._stop.is_set():
+                return True
+            key = str(split.resolve())
+            self.processed.add(key)
+            messages, warning = read_split_safely(split, topics=TOPICS)
+            if warning:
+                self.splits_skipped += 1
+                self.get_logger().warning(warning)
+                continue
+            self._ingest(messages)
+            replaying = key in self.replay_only
+            self.learned.add(key)
+            for episode in self.builder.pop_finished():
+                self._learn_episode(episode, update=not replaying)
+        return bool(splits)
+
+    def _ingest(self, messages) -> None:
+        for topic, _, cdr in messages:
+            try:
+                if topic == common.JOINT_STATES:
+                    stamp_ns, names, position, velocity, effort = decode_joint_state(cdr)
+                    self.builder.add_sample(joint_state_sample(stamp_ns, names, position,
+                                                               velocity, effort))
+                else:
+                    self.builder.add_event(decode_episode_event(cdr))
+            except InvalidInput as err:
+                self.states_refused += 1
+                self.get_logger().warning(f"refused recorded {topic} message: {err}",
+                                          throttle_duration_sec=5.0)
+
+    def _learn_episode(self, episode, update: bool) -> None:
+        learner = self.learner
+        for t in episode.transitions:
+            learner.observe(t.state, t.action, t.reward, t.next_state, t.terminated,
+                            t.episode_id)
+            if update:
+                learner.after_step(len(learner.real))
+        if not update:
+            return
+        learner.between_episodes(len(learner.real))
+        self.episodes += 1
+        kind = "eval" if episode.evaluation else "train"
+        self.last_return[kind] = episode.episode_return
+        if episode.evaluation and not (self.best_eval_return >= episode.episode_return):
+            self.best_eval_return = episode.episode_return
+        self._append_episode_row(episode, kind)
+
+    def _append_episode_row(self, episode, kind: str) -> None:
+        path = self.checkpoint_dir / "episodes.csv"
+        new = not path.exists()
+        with path.open("a", newline="") as fh:
+            writer = csv.writer(fh)
+            if new:
+                writer.writerow(EPISODE_FIELDS)
+            writer.writerow([episode.episode, int(kind == "eval"), int(episode.terminated),
+                             len(episode.transitions), f"{episode.episode_return:.3f}",
+                             len(self.learner.real), self.learner.stats.version,
+                             f"{time.monotonic() - self._t0:.1f}"])
+
+    # ---------------------------------------------------------------- checkpoints
+
+    def _maybe_checkpoint(self, force: bool) -> None:
+        version = self.learner.stats.version
+        if version == self._last_saved_version:
+            return
+        if not force and time.monotonic() - self._last_announce < self.params.announce_period_s:
+            return
+        step = len(self.learner.real)
+        payload = self.learner.checkpoint_payload(step, self.episodes)
+        payload.pop("replay", None)          # the bags are the replay buffer's source
+        payload["ros"] = {"learned_splits": sorted(self.learned | self.replay_only),
+                          "episodes": self.episodes}
+        path = save_checkpoint(checkpoint_path(self.checkpoint_dir, step), payload)
+        self._last_saved_version = version
+        self._last_announce = time.monotonic()
+        for _, old in list_checkpoints(self.checkpoint_dir)[:-self.params.keep_checkpoints]:
+            old.unlink(missing_ok=True)
+        self.announced_version, self.announced_path = version, str(path.resolve())
+        self.checkpoint_pub.publish(String(data=json.dumps(
+            {"path": self.announced_path, "version": version, "step": step})))
+        self.get_logger().info(f"checkpoint version {version} at step {step}: {path}")
+
+    # ---------------------------------------------------------------- reporting
+
+    def values(self) -> dict:
+        s = self.learner.stats
+        return {"real_transitions": s.real_transitions,
+                "imagined_transitions": s.imagined_transitions, "td3_updates": s.td3_updates,
+                "model_fits": s.model_fits, "imagination_rounds": s.imagination_rounds,
+                "critic_loss": s.last_critic_loss, "actor_loss": s.last_actor_loss,
+                "model_loss": s.last_model_loss, "update_s": s.update_seconds,
+                "version": s.version, "checkpoint_version": self.announced_version,
+                "episodes": self.episodes, "splits_read": len(self.processed),
+                "splits_skipped": self.splits_skipped, "states_refused": self.states_refused,
+                "last_train_return": self.last_return["train"],
+                "last_eval_return": self.last_return["eval"],
+                "best_eval_return": self.best_eval_return}
+
+    def collect(self):
+        values = self.values()
+        if self.splits_skipped:
+            return (common.Diagnostics.WARN, f"{self.splits_skipped} damaged splits skipped",
+                    values)
+        return common.Diagnostics.OK, f"version {self.learner.stats.version}", values
+
+    def close(self) -> None:
+        self._stop.set()
+        self._thread.join(timeout=60.0)
+        try:
+            self._maybe_checkpoint(force=True)   # a restart resumes from here
+        except Exception as err:  # noqa: BLE001 - report, do not hide the summary
+            self.get_logger().error(f"final checkpoint failed: {err}")
+        print("SUMMARY " + json.dumps({"node": "learner", **self.values()}), flush=True)
+
+
+def main(argv: list[str] | None = None) -> int:
+    return common.run_node("learner", SUMMARY, LearnerParams, RUN_SECTIONS, LearnerNode, argv)
+
+
+if __name__ == "__main__":
+    sys.exit(main())

@@ -1,0 +1,114 @@
+"""The learner as a real process: learns from closed splits, skips a truncated mcap with a
+warning naming it, announces checkpoints the planner loads, and resumes after a crash while
+the planner keeps its weights."""
+from __future__ import annotations
+
+import os
+import time
+from pathlib import Path
+
+import numpy as np
+
+from rthcp_core.bag import EPISODE_TOPIC, EPISODE_TYPE, JOINT_STATE_TYPE, BagWriter, \
+    EpisodeEvent, encode_episode_event, encode_joint_state
+from rthcp_core.checkpoint import list_checkpoints
+from rthcp_core.config import RunConfig
+from rthcp_core.ros_logic import joint_state_fields
+from rthcp_core.twin import make_env
+
+DT_NS = 20_000_000
+TICKS = 120           # per episode
+SMALL = ("td3.hidden_sizes:=[32, 32]", "td3.batch_size:=32", "schedule.learning_starts:=64",
+         "schedule.model_fit_first:=64", "schedule.model_fit_every:=200",
+         "schedule.imagination_every:=200", "schedule.imagination_rollouts:=16",
+         "schedule.imagination_updates:=10", "model.max_fit_steps:=20", "model.batch_size:=32",
+         "announce_period_s:=1.0", "poll_period_s:=0.3", "stale_split_s:=1.0")
+
+
+def write_bag(directory: Path, episodes: range, t0_ns: int, seed: int) -> int:
+    """A bag like the recorder's: one split per episode; returns the transitions in it."""
+    env = make_env(RunConfig())
+    rng = np.random.default_rng(seed)
+    topics = {"/furuta/joint_states": JOINT_STATE_TYPE, EPISODE_TOPIC: EPISODE_TYPE}
+    transitions = 0
+    with BagWriter(directory, topics, split_on_episode=True) as bag:
+        tick = 0
+        for episode in episodes:
+            bag.new_split()
+            obs, _ = env.reset(seed=seed + episode)
+            volts = 0.0
+            for k in range(TICKS):
+                stamp = t0_ns + tick * DT_NS
+                if k == 0:
+                    bag.write(EPISODE_TOPIC, encode_episode_event(
+                        EpisodeEvent("start", episode, tick, stamp)), stamp)
+                names, pos, vel, eff = joint_state_fields(obs, volts)
+                bag.write("/furuta/joint_states",
+                          encode_joint_state(stamp, names, pos, vel, eff), stamp)
+                if k == TICKS - 1:
+                    bag.write(EPISODE_TOPIC, encode_episode_event(
+                        EpisodeEvent("end", episode, tick, stamp)), stamp + 1)
+                action = float(rng.uniform(-1, 1))
+                volts = 4.0 * action
+                obs, *_ = env.step(np.array([action]))
+                tick += 1
+            transitions += TICKS - 1
+    return transitions
+
+
+def test_learner_skips_a_truncated_split_announces_and_resumes(graph, probe, tmp_path):
+    bags = tmp_path / "bags"
+    expected = write_bag(bags / "run_a", range(3), 1_700_000_000 * 10**9, seed=1)
+    # a recorder killed mid-write: its newest split is cut short and never listed
+    crashed = bags / "run_b"
+    write_bag(crashed, range(1), 1_700_000_100 * 10**9, seed=2)
+    good = crashed / "run_b_0.mcap"
+    cut = crashed / "run_b_1.mcap"
+    cut.write_bytes(good.read_bytes()[: good.stat().st_size // 2])
+    old = time.time() - 60
+    os.utime(cut, (old, old))
+    expected += TICKS - 1
+    ckpts = tmp_path / "ckpt"
+    args = (f"bag_dir:={bags}", f"checkpoint_dir:={ckpts}", *SMALL)
+
+    graph.start("planner", "delay_steps:=1", "planner.population:=50",
+                "planner.policy_samples:=5", "planner.elites:=5")
+    graph.start("learner", *args)
+    assert graph.wait_log("learner", "skipping damaged bag file"), \
+        graph.procs["learner"].log()[-3000:]
+    log = graph.procs["learner"].log()
+    assert str(cut) in log and "WARN" in log
+    assert probe.wait_for(lambda: probe.diag("learner", "real_transitions") == expected
+                          and probe.diag("learner", "td3_updates", 0) > 0
+                          and probe.diag("learner", "checkpoint_version", -1) > 0, 90, graph)
+    assert probe.wait_for(lambda: probe.announcements, 10)
+    announced = probe.announcements[-1]
+    assert Path(announced["path"]).is_file() and announced["version"] > 0
+    assert probe.wait_for(lambda: probe.diag("planner", "checkpoint_version")
+                          == probe.announcements[-1]["version"], 60, graph)
+
+    graph.kill("learner")                                # a crash: no final checkpoint
+    probe.diagnostics.pop("learner", None)
+    planner_version = probe.diag("planner", "checkpoint_version")
+    time.sleep(1.5)
+    assert graph.procs["planner"].popen.poll() is None
+    assert probe.diag("planner", "checkpoint_version") == planner_version   # keeps weights
+    saved = list_checkpoints(ckpts)
+    assert saved
+
+    graph.start("learner", *args, name="learner2")
+    assert graph.wait_log("learner2", "resumed from"), graph.procs["learner2"].log()[-3000:]
+    assert probe.wait_for(lambda: probe.diag("learner", "real_transitions") == expected, 60, graph)
+    time.sleep(1.5)
+    assert probe.diag("learner", "td3_updates") == 0      # old data refills the buffer only
+    resumed_version = probe.diag("learner", "version")
+    assert resumed_version >= planner_version            # the newest checkpoint written
+    more = write_bag(bags / "run_c", range(3, 4), 1_700_000_200 * 10**9, seed=3)
+    assert probe.wait_for(lambda: probe.diag("learner", "real_transitions") == expected + more
+                          and probe.diag("learner", "td3_updates", 0) > 0, 60, graph)
+    summary = graph.stop("learner2")
+    assert summary["version"] > resumed_version and summary["splits_skipped"] == 1, summary
+    planner = graph.stop("planner")
+    assert planner["swaps"] >= 1 and planner["swap_failures"] == 0, planner
+    rows = (ckpts / "episodes.csv").read_text().splitlines()
+    assert rows[0].startswith("episode,evaluation") and len(rows) == 1 + 4 + 1   # replayed episodes not again
