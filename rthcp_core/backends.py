@@ -259,8 +259,8 @@ class SerialBackend:
     def __init__(self, config: SerialConfig | None = None, max_voltage_v: float = 4.0,
                  serial_factory: Callable[..., Any] | None = None):
         self.config = config if config is not None else SerialConfig()
-        if not (isinstance(max_voltage_v, (int, float)) and 0 < max_voltage_v <= 65.0):
-            raise InvalidInput(f"max_voltage_v = {max_voltage_v!r}: must be in (0, 65] V")
+        if not (isinstance(max_voltage_v, (int, float)) and 0 < max_voltage_v <= 32.767):
+            raise InvalidInput(f"max_voltage_v = {max_voltage_v!r}: must be in (0, 32.767] V")
         c = self.config
         self.requested_config = proto.Config(c.counts_per_rev,
                                              proto.volts_to_mv(float(max_voltage_v)),
@@ -291,6 +291,7 @@ class SerialBackend:
         self.last_error = ""
         self.outage_cause = ""                # the error that began the latest outage
         self.outage_s_total = 0.0
+        self._io_lock = threading.RLock()     # write() may run in another thread than read()
 
     # ---------------------------------------------------------------- lifecycle
 
@@ -419,7 +420,10 @@ class SerialBackend:
         return seq
 
     def _send(self, msg: proto.Message) -> None:
-        self._port.write(proto.encode(msg))
+        with self._io_lock:
+            if self._port is None:
+                raise ConnectionError("the port was closed meanwhile")  # an OSError
+            self._port.write(proto.encode(msg))
 
     def _zero_quietly(self) -> None:
         if self._port is not None and self.phase == "streaming":
@@ -429,7 +433,8 @@ class SerialBackend:
                 pass
 
     def _release(self) -> None:
-        port, self._port = self._port, None
+        with self._io_lock:
+            port, self._port = self._port, None
         if port is not None:
             try:
                 port.close()
@@ -454,6 +459,10 @@ class SerialBackend:
         self._last_sent = now
 
     def _outage(self, error: BaseException | str, now: float) -> None:
+        with self._io_lock:
+            self._outage_locked(error, now)
+
+    def _outage_locked(self, error: BaseException | str, now: float) -> None:
         self.last_error = str(error)
         if self._outage_started is None:
             self._outage_started = now
@@ -500,11 +509,14 @@ class SerialBackend:
         elif now - self._last_rx > c.stall_timeout_s:
             self._outage(f"no valid frame for {c.stall_timeout_s} s (device stalled)", now)
             return
+        port = self._port     # write() in another thread may drop it on an I/O error
+        if port is None:
+            return
         try:
-            ready, _, _ = select.select([self._port.fileno()], [], [], max(0.0, wait_s))
+            ready, _, _ = select.select([port.fileno()], [], [], max(0.0, wait_s))
             if not ready:
                 return
-            data = self._port.read(4096)
+            data = port.read(4096)
         except _SERIAL_ERRORS as exc:
             self._outage(exc, time.monotonic())
             return

@@ -5,6 +5,7 @@ a second; the assertions are on behaviour (sequence numbers, echoed voltages, fl
 counters), never on how fast anything was.
 """
 import gc
+import threading
 import time
 
 import numpy as np
@@ -114,6 +115,34 @@ def test_unplug_and_replug_is_recovered_and_reported(emulator):
     assert "disconnected" in diag["outage_cause"] or "Input/output" in diag["outage_cause"]
     assert diag["seq_gaps"] == 0                         # a new stream, not a gap
     assert emulator.stats["pty_opens"] == 2
+
+
+def test_writes_from_another_thread_survive_an_unplug(emulator):
+    errors, stop = [], threading.Event()
+
+    def writer(backend):
+        while not stop.is_set():
+            try:
+                backend.write(0.1)
+            except Exception as exc:  # noqa: BLE001 - the test reports it
+                errors.append(exc)
+            time.sleep(0.002)
+
+    with backend_for(emulator, reconnect_backoff_s=0.02) as backend:
+        thread = threading.Thread(target=writer, args=(backend,))
+        thread.start()
+        try:
+            stream(backend, 3)
+            emulator.disconnect(0.2)
+            deadline = time.monotonic() + 3.0
+            while backend.diagnostics()["reconnects"] == 0:
+                assert time.monotonic() < deadline, backend.diagnostics()
+                backend.read(0.05)
+            assert stream(backend, 5)[-1].applied_voltage_v == 0.1
+        finally:
+            stop.set()
+            thread.join()
+    assert errors == []
 
 
 def test_a_stalled_device_counts_as_an_outage_and_recovers(emulator):

@@ -5,7 +5,9 @@ least 10x), encode + parse latency of one State frame, and the latency from the 
 emulator writing a State to SerialBackend.read() returning it over a real pty, with the
 emulator in its own process (as the firmware is on its own chip) and the host writing a
 Command back every tick. RTHCP_BENCH_TICKS sets the number of ticks (default 3000 = 60 s;
-the issue's 0-missed-ticks target is stated for 15000).
+the issue's 0-missed-ticks target is stated for 15000). The pty latency is mostly OS
+scheduling: on a busy machine compare with `chrt -f 50 pytest -s ...` (both processes
+SCHED_FIFO, as the bridge's realtime_priority parameter does).
 """
 import ast
 import os
