@@ -99,9 +99,10 @@ def _score(next_states: torch.Tensor, actions: torch.Tensor, nets: _Nets,
            discounts: torch.Tensor, gamma_h: float, task: TaskConfig) -> torch.Tensor:
     """G [n] of trajectories s_1..s_H [H, n, 4] under actions a_0..a_{H-1} [H, n]."""
     rewards = task_fn.reward(next_states, actions)                      # r_t, [H, n]
-    alive = task_fn.terminated(next_states, task).logical_not_().cumprod(0)   # s_1..s_t ok
+    # alive[t]: s_1..s_{t+1} all within the rotor limit
+    alive = task_fn.terminated(next_states, task).logical_not_().cumprod(0)
     if rewards.shape[0] > 1:
-        rewards[1:].mul_(alive[:-1])           # r_t counts if s_1..s_{t-1} are in bounds
+        rewards[1:].mul_(alive[:-1])           # r_t is paid if s_1..s_t were in bounds
     returns = discounts @ rewards
     return torch.addcmul(returns, alive[-1], _terminal_value(nets, next_states[-1]),
                          value=gamma_h)
