@@ -4,6 +4,7 @@ planner:
     run_config: ""              # RunConfig YAML shared by the nodes ("" = the defaults)
     checkpoint: ""              # start from these weights ("" = random until /rthcp/checkpoint)
     calibration_plans: 50       # plans timed at start-up when delay_steps is 0
+    calibration_margin: 1.5     # d = H_e,min(1.5 x T_i p99): the live graph is busier than the calibration
     explore_without_episode: true
     diagnostics_period_s: 1.0
     algorithm: rthcp            # rthcp | td3

@@ -541,12 +541,16 @@ class PlannerParams:
     run_config: str = ""                 # RunConfig YAML (algorithm, d, planner, model, td3)
     checkpoint: str = ""                 # start from these weights ("" = wait for /rthcp/checkpoint)
     calibration_plans: int = 50          # plans timed at start-up when delay_steps is 0
+    calibration_margin: float = 1.5      # d = H_e,min(margin * T_i p99): the live graph is busier
     explore_without_episode: bool = True  # before any episode record: training (noise on)
     diagnostics_period_s: float = 1.0    # /diagnostics publication period
 
     def __post_init__(self) -> None:
         _require(self.calibration_plans >= 5, "calibration_plans", self.calibration_plans,
                  "must be >= 5")
+        _require(isinstance(self.calibration_margin, (int, float))
+                 and 1.0 <= self.calibration_margin <= 10.0, "calibration_margin",
+                 self.calibration_margin, "must lie in [1, 10]")
         _positive_param(self, "diagnostics_period_s")
 
 

@@ -94,6 +94,15 @@ class BridgeNode(Node):
         self.diagnostics = common.Diagnostics(self, self.params.diagnostics_period_s,
                                               self.collect)
         sys.setswitchinterval(0.0005)   # the tick thread must get the GIL back quickly
+        self.realtime = False
+        priority = self.params.realtime_priority
+        if priority:   # this thread (the executor's) and the tick thread inherit it
+            try:
+                os.sched_setscheduler(0, os.SCHED_FIFO, os.sched_param(priority))
+                self.realtime = True
+            except (PermissionError, OSError) as err:
+                self.get_logger().warning(f"realtime_priority = {priority}: not granted "
+                                          f"({err}); ticking at normal priority")
         self._thread = threading.Thread(target=self._loop, name="bridge-tick", daemon=True)
         self._thread.start()
         self.get_logger().info(f"bridge ready: backend {self.params.backend}, dt "
@@ -131,12 +140,6 @@ class BridgeNode(Node):
     # ---------------------------------------------------------------- tick thread
 
     def _loop(self) -> None:
-        priority = self.params.realtime_priority
-        if priority:
-            try:
-                os.sched_setscheduler(0, os.SCHED_FIFO, os.sched_param(priority))
-            except (PermissionError, OSError) as err:
-                self.get_logger().warning(f"realtime_priority {priority}: not granted ({err})")
         sim = self.params.backend == "sim"
         wanted = self.params.wait_for_subscribers
         if wanted:
@@ -288,6 +291,7 @@ class BridgeNode(Node):
     def values(self) -> dict:
         dev = self.jitter.deviation_s
         values = {"backend": self.params.backend, "ticks": self.tick, "phase": self.phase,
+                  "realtime": self.realtime,
                   "episode": self.episode, "episodes_done": self.episodes_done,
                   "last_return": self.last_return,
                   "jitter_ms_p50": dev.percentile(50) * 1e3,

@@ -92,6 +92,7 @@ class PlannerNode(Node):
             self.controller = TD3Controller(agent, noise, rng)
         self.plan_times_ms = Rolling()
         self.delay_steps = self._choose_delay()
+        self._warm_up()
 
         self.mirror = ActionBuffer(fallback_action=0.0)
         self.schedule = DecisionSchedule(self.delay_steps)
@@ -137,23 +138,33 @@ class PlannerNode(Node):
         if run.delay_steps > 0:
             self.get_logger().info(f"d = {run.delay_steps} (fixed by delay_steps)")
             return run.delay_steps
-        from rthcp_core.calibrate import he_min, measure_plan_times
-        times_s = measure_plan_times(self.hybrid, n=self.params.calibration_plans)
-        self.hybrid.reset()
-        for t in times_s:
-            self.plan_times_ms.add(t * 1e3)
-        p50, p99 = np.percentile(times_s, 50), np.percentile(times_s, 99)
-        d = he_min(float(p99), self.period_s)
+        from rthcp_core.calibrate import format_table, he_min, measure_inference_time
         cfg = run.planner
+        (row,) = measure_inference_time(self.hybrid, horizons=(cfg.horizon,),
+                                        n=self.params.calibration_plans,
+                                        period_s=self.period_s, pending_steps=2, warmup=5,
+                                        seed=run.seed)
+        margin = self.params.calibration_margin
+        d = he_min(margin * row["p99_ms"] / 1e3, self.period_s)
         self.get_logger().info(
-            f"calibration (Table I): H^p={cfg.horizon} P={cfg.population} I={cfg.iterations} "
-            f"threads={cfg.threads} dtype={cfg.dtype}: T_i p50 {p50 * 1e3:.1f} ms, "
-            f"p99 {p99 * 1e3:.1f} ms over {len(times_s)} plans -> H_e,min = d = {d} "
+            f"calibration (Table I), P={cfg.population} I={cfg.iterations} "
+            f"threads={cfg.threads} dtype={cfg.dtype}, {row['n']} plans:\n"
+            f"{format_table([row])}\n-> d = H_e,min({margin} x T_i p99) = {d} "
             f"({d * self.period_s * 1e3:.0f} ms)")
         if d > cfg.horizon:
             raise ConfigError(f"planner.horizon = {cfg.horizon}: below the calibrated d = {d} "
                               "(a plan could not cover the time until the next one)")
         return d
+
+    def _warm_up(self, plans: int = 10) -> None:
+        """Throw-away decisions before subscribing: torch's first calls are several times
+        slower, and a slow first plan on the live graph would be a gap."""
+        state = np.zeros(4)
+        for _ in range(plans):
+            if self.hybrid is not None:
+                self.hybrid.warmup(self.delay_steps)
+            else:
+                self.agent.act(state, 0.0, np.random.default_rng(0))
 
     # ---------------------------------------------------------------- callbacks
 

@@ -224,5 +224,6 @@ def probe(domain_id):
 @pytest.fixture
 def fast_planner() -> tuple[str, ...]:
     """Planner parameters small enough to keep up on a loaded 2-core CI machine."""
-    return ("planner.population:=100", "planner.policy_samples:=10", "planner.elites:=10",
-            "planner.iterations:=2", "planner.horizon:=6", "calibration_plans:=20")
+    return ("planner.population:=64", "planner.policy_samples:=8", "planner.elites:=8",
+            "planner.iterations:=2", "planner.horizon:=10", "calibration_plans:=20",
+            "calibration_margin:=2.0")

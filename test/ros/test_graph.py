@@ -27,9 +27,9 @@ def test_graph_runs_records_and_swaps_weights_without_gaps(graph, probe, tmp_pat
 
     graph.start("recorder", f"output:={tmp_path / 'bags'}", "bag_name:=run")
     graph.start("executor")
-    graph.start("planner", "delay_steps:=3", *fast_planner)
+    graph.start("planner", "delay_steps:=0", *fast_planner)
     graph.start("bridge", "wait_for_subscribers:=4", "eval_every:=2")   # + probe
-    assert graph.wait_log("planner", "d = "), graph.procs["planner"].log()
+    assert graph.wait_log("planner", "H_e,min"), graph.procs["planner"].log()
     assert probe.wait_for(lambda: _armed(probe), 90, graph), (
         graph.procs["bridge"].log()[-2000:], graph.procs["executor"].log()[-2000:])
     t0 = time.monotonic()
@@ -92,7 +92,7 @@ def test_killing_the_planner_makes_the_executor_send_zero_and_count_gaps(graph, 
     graph.kill("planner")
     killed = time.monotonic()
     time.sleep(3.0)
-    # the buffer covered at most H^p = 6 ticks (0.12 s) after the last plan
+    # the buffer covered at most H^p = 10 ticks (0.2 s) after the last plan
     after = [v for t, v in probe.commands if t > killed + 0.5]
     assert len(after) > 50 and all(v == 0.0 for v in after), after[:20]
     assert probe.wait_for(lambda: (probe.diag("executor", "gaps") or 0) > 50, 5)
