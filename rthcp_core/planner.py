@@ -21,8 +21,9 @@ work is arranged by op count:
   iterations only re-draw, re-roll and re-score the Gaussian share;
 * rewards, terminations, masks and discounting run once per iteration on the whole [H, N]
   trajectory, not once per step; no host sync inside the loops;
-* the rollout-and-score kernels are pure functions of tensors, so ``cfg.compile`` can hand
-  them to ``torch.compile`` unchanged (compiled once, when the planner is built).
+* the whole decision after the random draws (``_cem``) is one pure function of tensors,
+  so ``cfg.torch_compile`` hands it to ``torch.compile`` unchanged; eager stays the
+  default (compiling needs a C++ compiler and about a minute, paid in ``warmup``).
 
 What is returned is the best sequence scored, not the weighted mean: it is a trajectory the
 model actually evaluated, so its predicted return is known, and the mean of a multi-modal

@@ -238,6 +238,16 @@ def test_deterministic_for_a_seed() -> None:
     assert not np.array_equal(ra.actions, rc.actions)
 
 
+def test_warmup_leaves_no_trace() -> None:
+    cfg = PlannerConfig(population=64, policy_samples=8, iterations=2, horizon=4, elites=8)
+    state, pending = np.array([0.1, 0.5, -0.3, 1.0]), np.array([0.2, -0.2])
+    warmed, cold = _real_planner(cfg, 4), _real_planner(cfg, 4)
+    warmed.warmup(2)
+    for _ in range(2):
+        np.testing.assert_array_equal(warmed.plan(state, pending).actions,
+                                      cold.plan(state, pending).actions)
+
+
 def test_real_model_start_state_and_outputs() -> None:
     planner = _real_planner(PlannerConfig(population=64, policy_samples=8, iterations=2,
                                           horizon=5, elites=8), 0)
