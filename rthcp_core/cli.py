@@ -1,0 +1,163 @@
+"""`rthcp`: train, evaluate, calibrate and benchmark RT-HCP on the simulated twin.
+
+Every flag overrides one RunConfig field; everything else comes from the YAML given with
+--config (see config/train.yaml) or the dataclass defaults, and the resolved config is
+written next to the results so a run can be reproduced from its output directory.
+"""
+from __future__ import annotations
+
+import argparse
+import dataclasses
+import json
+import logging
+import sys
+from pathlib import Path
+
+from rthcp_core.config import ConfigError, RunConfig, load_config
+
+
+def _run_config(args) -> RunConfig:
+    config = load_config(args.config) if args.config else RunConfig()
+    overrides = {}
+    if getattr(args, "algorithm", None):
+        overrides["algorithm"] = args.algorithm
+    if getattr(args, "seed", None) is not None:
+        overrides["seed"] = args.seed
+    if getattr(args, "delay", None) is not None:
+        overrides["delay_steps"] = args.delay
+    if getattr(args, "jitter", False):
+        overrides["inference_jitter"] = True
+    config = dataclasses.replace(config, **overrides)
+    if getattr(args, "steps", None) is not None:
+        config = dataclasses.replace(
+            config, schedule=dataclasses.replace(config.schedule, total_steps=args.steps))
+    return config
+
+
+def cmd_train(args) -> int:
+    from rthcp_core.trainer import train
+    config = _run_config(args)
+    out = Path(args.output or f"runs/{config.algorithm}_seed{config.seed}")
+    summary = train(config, out, progress=not args.quiet, resume=not args.fresh)
+    print(json.dumps(summary, indent=2))
+    print(f"results in {out}/ (eval.csv, learning_curve.png, checkpoints/, summary.json)")
+    return 0
+
+
+def cmd_evaluate(args) -> int:
+    from rthcp_core.trainer import evaluate
+    out = Path(args.output or Path(args.checkpoint).parent.parent / "evaluation")
+    report = evaluate(args.checkpoint, args.episodes, out)
+    print(json.dumps({k: v for k, v in report.items() if k != "per_episode"}, indent=2))
+    print(f"trajectory plot: {out / 'trajectory.png'}")
+    return 0
+
+
+def cmd_calibrate(args) -> int:
+    from rthcp_core.calibrate import format_table, measure_inference_time
+    from rthcp_core.trainer import build_agent
+    config = dataclasses.replace(_run_config(args), delay_steps=1)
+    planner = build_agent(config).planner
+    rows = measure_inference_time(planner, horizons=args.horizons, n=args.n,
+                                  period_s=config.task.period_s)
+    print(format_table(rows))
+    print(f"(dt = {config.task.period_s * 1e3:.0f} ms; H_e,min = int(T_i / dt) + 1 from p99)")
+    return 0
+
+
+def cmd_bench_plan(args) -> int:
+    from rthcp_core.calibrate import bench_plan
+    config = _run_config(args)
+    if args.dtype:
+        config = dataclasses.replace(
+            config, planner=dataclasses.replace(config.planner, dtype=args.dtype))
+    result = bench_plan(config.planner, task=config.task, model_cfg=config.model,
+                        td3_cfg=config.td3, params=config.physics, n=args.n)
+    print(json.dumps(result, indent=2))
+    return 0
+
+
+def cmd_demo(args) -> int:
+    from rthcp_core.demo import run_demo
+    return run_demo(Path(args.output), quick=args.quick)
+
+
+def cmd_emulator(args) -> int:
+    from rthcp_core.emulator import run_emulator
+    return run_emulator(args) or 0
+
+
+def _common(p: argparse.ArgumentParser) -> None:
+    p.add_argument("--config", help="YAML RunConfig (config/train.yaml); flags override it")
+    p.add_argument("--seed", type=int)
+
+
+def build_parser() -> argparse.ArgumentParser:
+    parser = argparse.ArgumentParser(prog="rthcp", description=__doc__.splitlines()[0])
+    parser.add_argument("-v", "--verbose", action="store_true", help="log at INFO level")
+    sub = parser.add_subparsers(dest="command", required=True)
+
+    p = sub.add_parser("train", help="learn the swing-up on the twin")
+    _common(p)
+    p.add_argument("--algorithm", choices=["rthcp", "td3"])
+    p.add_argument("--steps", type=int, help="environment steps (schedule.total_steps)")
+    p.add_argument("--delay", type=int, help="d = H_e; 0 = calibrate from measured T_i")
+    p.add_argument("--jitter", action="store_true",
+                   help="draw each inference time from the measured distribution")
+    p.add_argument("--output", help="output directory (default runs/<algorithm>_seed<seed>)")
+    p.add_argument("--fresh", action="store_true", help="ignore checkpoints in --output")
+    p.add_argument("--quiet", action="store_true", help="no progress bar")
+    p.set_defaults(func=cmd_train)
+
+    p = sub.add_parser("evaluate", help="evaluate a checkpoint (Table II, Fig. 5)")
+    p.add_argument("checkpoint")
+    p.add_argument("--episodes", type=int, default=10)
+    p.add_argument("--output")
+    p.set_defaults(func=cmd_evaluate)
+
+    p = sub.add_parser("calibrate", help="measure T_i per planning horizon (Table I)")
+    _common(p)
+    p.add_argument("--horizons", type=int, nargs="+", default=[1, 3, 5, 10, 15])
+    p.add_argument("--n", type=int, default=200, help="plans timed per horizon")
+    p.set_defaults(func=cmd_calibrate)
+
+    p = sub.add_parser("bench", help="benchmarks")
+    bench = p.add_subparsers(dest="bench", required=True)
+    b = bench.add_parser("plan", help="planner latency vs the bare network floor (JSON)")
+    _common(b)
+    b.add_argument("--n", type=int, default=300)
+    b.add_argument("--dtype", choices=["float32", "bfloat16"])
+    b.set_defaults(func=cmd_bench_plan)
+
+    p = sub.add_parser("demo", help="train, evaluate and plot on the twin (make demo)")
+    p.add_argument("--output", default="runs/demo")
+    p.add_argument("--quick", action="store_true", help="a short smoke run")
+    p.set_defaults(func=cmd_demo)
+
+    p = sub.add_parser("firmware-emulator", help="the Furuta firmware over a pseudo-terminal")
+    try:
+        from rthcp_core.emulator import add_emulator_arguments
+        add_emulator_arguments(p)
+    except ImportError:  # pragma: no cover - emulator module missing
+        pass
+    p.set_defaults(func=cmd_emulator)
+    return parser
+
+
+def main(argv: list[str] | None = None) -> int:
+    parser = build_parser()
+    args = parser.parse_args(argv)
+    logging.basicConfig(level=logging.INFO if args.verbose else logging.WARNING,
+                        format="%(levelname)s %(name)s: %(message)s")
+    try:
+        return args.func(args)
+    except ConfigError as exc:
+        print(f"rthcp: invalid configuration: {exc}", file=sys.stderr)
+        return 2
+    except KeyboardInterrupt:
+        print("rthcp: interrupted", file=sys.stderr)
+        return 130
+
+
+if __name__ == "__main__":
+    sys.exit(main())

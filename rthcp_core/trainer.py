@@ -1,0 +1,253 @@
+"""Headless training and evaluation on the twin: the main job behind `rthcp train/evaluate`.
+
+One path for both algorithms: RT-HCP (hybrid model + CEM d-step MPC + TD3) and the TD3
+baseline run in the same delay-MDP runner, with the same twin, task and evaluation, so
+their learning curves compare under identical conditions.
+"""
+from __future__ import annotations
+
+import csv
+import json
+import logging
+import math
+import time
+from dataclasses import dataclass
+from pathlib import Path
+
+import numpy as np
+import torch
+import yaml
+
+from rthcp_core.calibrate import he_min
+from rthcp_core.checkpoint import latest_checkpoint, load_checkpoint, save_checkpoint
+from rthcp_core.config import RunConfig, from_dict, to_dict
+from rthcp_core.controllers import RTHCPController, TD3Controller
+from rthcp_core.metrics import episode_metrics, summarise
+from rthcp_core.planner import HybridPlanner
+from rthcp_core.plots import learning_curve, trajectory
+from rthcp_core.runner import DelayMDPRunner, empirical_inference_time
+from rthcp_core.schedule import Learner
+from rthcp_core.twin import make_env
+
+log = logging.getLogger(__name__)
+
+EVAL_FIELDS = ["step", "episodes", "wall_s", "eval_return_mean", "eval_return_std",
+               "eval_return_min", "eval_return_max", "train_return_last", "gaps",
+               "late_plans", "delay_steps"]
+
+
+@dataclass
+class Agent:
+    """What a run controls with: the learner's networks wrapped in a controller."""
+
+    learner: Learner
+    controller: object
+    planner: HybridPlanner | None
+    delay_steps: int
+    plan_times_s: list
+    step_ref: dict                 # the training step, read by the exploration schedule
+
+
+def build_agent(config: RunConfig, learner: Learner | None = None) -> Agent:
+    """Learner + controller; d from the config, or calibrated from measured T_i."""
+    torch.set_num_threads(config.torch_threads)
+    learner = learner or Learner(config)
+    rng = np.random.default_rng(config.seed + 3)
+    step_ref = {"step": 0}
+    noise = lambda: learner.exploration_std(step_ref["step"])  # noqa: E731
+    planner = None
+    times: list = []
+    if config.algorithm == "rthcp":
+        planner = HybridPlanner(learner.model, learner.agent, config.planner, config.task,
+                                seed=config.seed + 4)
+        planner.warmup(max(config.delay_steps, 1))
+        controller = RTHCPController(planner, noise, rng)
+    else:
+        controller = TD3Controller(learner.agent, noise, rng)
+    if config.delay_steps == 0 or config.inference_jitter:
+        times = decision_times(controller, n=100, pending_steps=max(config.delay_steps, 1))
+    delay = config.delay_steps
+    if delay == 0:
+        delay = he_min(float(np.percentile(times, 99)), config.task.period_s)
+    return Agent(learner, controller, planner, delay, times, step_ref)
+
+
+def decision_times(controller, n: int, pending_steps: int, seed: int = 0) -> list:
+    """Measured T_i (s) of ``n`` decisions from random states: what d and jitter come from."""
+    rng = np.random.default_rng(seed)
+    states = rng.uniform(-1.0, 1.0, size=(n + 10, 4)) * np.array([0.5, np.pi, 5.0, 10.0])
+    pending = [0.0] * pending_steps
+    times = []
+    for i, state in enumerate(states):
+        start = time.perf_counter()
+        controller.decide(state, pending, explore=False)
+        if i >= 10:
+            times.append(time.perf_counter() - start)
+    return times
+
+
+def make_runner(config: RunConfig, agent: Agent, env, seed: int) -> DelayMDPRunner:
+    sampler = None
+    if config.inference_jitter and agent.plan_times_s:
+        sampler = empirical_inference_time(agent.plan_times_s, np.random.default_rng(seed))
+    return DelayMDPRunner(env, agent.controller, agent.delay_steps, config.task.period_s,
+                          inference_time=sampler)
+
+
+def evaluate_episodes(config: RunConfig, agent: Agent, episodes: int, seed: int) -> list:
+    """Episodes without exploration noise on a separately seeded twin."""
+    env = make_env(config)
+    runner = make_runner(config, agent, env, seed)
+    return [runner.run_episode(explore=False, seed=seed + i) for i in range(episodes)]
+
+
+def _row(step, episodes, wall_s, results, train_return, delay) -> dict:
+    returns = np.array([r.episode_return for r in results])
+    return {"step": step, "episodes": episodes, "wall_s": round(wall_s, 1),
+            "eval_return_mean": float(returns.mean()), "eval_return_std": float(returns.std()),
+            "eval_return_min": float(returns.min()), "eval_return_max": float(returns.max()),
+            "train_return_last": train_return, "gaps": int(sum(r.gaps for r in results)),
+            "late_plans": int(sum(r.late_plans for r in results)), "delay_steps": delay}
+
+
+def train(config: RunConfig, output_dir: str | Path, progress: bool = True,
+          resume: bool = True) -> dict:
+    """Train on the twin; writes eval.csv, learning_curve.png, checkpoints and summary.json."""
+    out = Path(output_dir)
+    (out / "checkpoints").mkdir(parents=True, exist_ok=True)
+    learner = Learner(config)
+    step = episode = 0
+    rows: list[dict] = []
+    ckpt = latest_checkpoint(out / "checkpoints") if resume else None
+    if ckpt is not None:
+        meta = learner.load_payload(load_checkpoint(ckpt))
+        step, episode = meta["step"], meta["episode"]
+        rows = _read_rows(out / "eval.csv")
+        log.info("resumed from %s at step %d", ckpt, step)
+    (out / "config.yaml").write_text(yaml.safe_dump(to_dict(config), sort_keys=False))
+    agent = build_agent(config, learner)
+    sched = config.schedule
+    env = make_env(config)
+    runner = make_runner(config, agent, env, config.seed + 10)
+    next_eval = (rows[-1]["step"] + sched.eval_every) if rows else 0
+    next_ckpt = (step // sched.checkpoint_every + 1) * sched.checkpoint_every
+    t0 = time.perf_counter()
+    train_return = math.nan
+    bar = _progress(progress, sched.total_steps, step)
+    counter = {"step": step}
+
+    def on_transition(s, a, r, s2, term):
+        learner.observe(s, a, r, s2, term, episode)
+
+    def on_step():
+        counter["step"] += 1
+        agent.step_ref["step"] = counter["step"]
+        learner.after_step(counter["step"])
+        if bar is not None:
+            bar.update(1)
+
+    while True:
+        step = counter["step"]
+        if step >= next_eval:
+            results = evaluate_episodes(config, agent, sched.eval_episodes,
+                                        seed=10_000 + 97 * len(rows))
+            rows.append(_row(step, episode, time.perf_counter() - t0, results, train_return,
+                             agent.delay_steps))
+            _write_rows(out / "eval.csv", rows)
+            next_eval = step + sched.eval_every
+            if bar is not None:
+                bar.set_postfix(eval=f"{rows[-1]['eval_return_mean']:.0f}",
+                                last=f"{train_return:.0f}")
+        if step >= next_ckpt or step >= sched.total_steps:
+            save_checkpoint(out / "checkpoints" / f"checkpoint_{step:08d}.pt",
+                            learner.checkpoint_payload(step, episode))
+            next_ckpt = step + sched.checkpoint_every
+        if step >= sched.total_steps:
+            break
+        result = runner.run_episode(explore=True, seed=config.seed * 100_003 + episode,
+                                    on_transition=on_transition, on_step=on_step)
+        episode += 1
+        train_return = result.episode_return
+        if learner.between_episodes(counter["step"]) and agent.planner is not None:
+            agent.planner.set_networks(learner.model, learner.agent)
+        if bar is not None:
+            bar.set_postfix(eval=f"{rows[-1]['eval_return_mean']:.0f}" if rows else "-",
+                            last=f"{train_return:.0f}", d=agent.delay_steps)
+    if bar is not None:
+        bar.close()
+    wall_s = time.perf_counter() - t0
+    learning_curve(rows, out / "learning_curve.png", config.algorithm.upper(),
+                   config.task.success_return)
+    summary = {"algorithm": config.algorithm, "seed": config.seed, "steps": step,
+               "episodes": episode, "wall_s": round(wall_s, 1),
+               "delay_steps": agent.delay_steps,
+               "plan_p99_ms": (float(np.percentile(agent.plan_times_s, 99)) * 1e3
+                               if agent.plan_times_s else None),
+               "steps_to_threshold": steps_to_threshold(rows, config.task.success_return),
+               "final_eval_return": rows[-1]["eval_return_mean"],
+               "best_eval_return": max(r["eval_return_mean"] for r in rows),
+               "learner": {k: v for k, v in vars(learner.stats).items() if k != "history"}}
+    (out / "summary.json").write_text(json.dumps(summary, indent=2))
+    return summary
+
+
+def steps_to_threshold(rows: list[dict], threshold: float) -> int | None:
+    for row in rows:
+        if row["eval_return_mean"] >= threshold:
+            return int(row["step"])
+    return None
+
+
+def evaluate(checkpoint: str | Path, episodes: int, output_dir: str | Path,
+             seed: int = 123_456) -> dict:
+    """Return, swing-up time and rotor deviation over N episodes (Table II) + a trajectory."""
+    payload = load_checkpoint(checkpoint)
+    config = from_dict(RunConfig, payload["config"])
+    learner = Learner(config)
+    learner.load_payload(payload, with_replay=False)
+    agent = build_agent(config, learner)
+    results = evaluate_episodes(config, agent, episodes, seed)
+    per_episode = [dict(episode_metrics(r.states, config.task.period_s),
+                        episode_return=r.episode_return, gaps=r.gaps) for r in results]
+    out = Path(output_dir)
+    out.mkdir(parents=True, exist_ok=True)
+    best = int(np.argmax([r.episode_return for r in results]))
+    trajectory(results[best].states, results[best].actions, config.task.period_s,
+               out / "trajectory.png", f"{config.algorithm.upper()} (episode {best})")
+    report = {"checkpoint": str(checkpoint), "episodes": episodes,
+              "delay_steps": agent.delay_steps,
+              "return": summarise([e["episode_return"] for e in per_episode]),
+              "swing_up_time_s": summarise([e["swing_up_time_s"] for e in per_episode]),
+              "rotor_deviation_max_rad": summarise([e["rotor_deviation_max_rad"]
+                                                    for e in per_episode]),
+              "rotor_deviation_mean_rad": summarise([e["rotor_deviation_mean_rad"]
+                                                     for e in per_episode]),
+              "gaps": int(sum(e["gaps"] for e in per_episode)),
+              "per_episode": per_episode}
+    (out / "evaluation.json").write_text(json.dumps(report, indent=2, default=str))
+    return report
+
+
+def _progress(enabled: bool, total: int, initial: int):
+    if not enabled:
+        return None
+    from tqdm import tqdm
+    return tqdm(total=total, initial=initial, unit="step", dynamic_ncols=True)
+
+
+def _write_rows(path: Path, rows: list[dict]) -> None:
+    tmp = path.with_suffix(".tmp")
+    with tmp.open("w", newline="") as fh:
+        writer = csv.DictWriter(fh, fieldnames=EVAL_FIELDS)
+        writer.writeheader()
+        writer.writerows(rows)
+    tmp.replace(path)
+
+
+def _read_rows(path: Path) -> list[dict]:
+    if not path.exists():
+        return []
+    with path.open() as fh:
+        return [{k: (float(v) if k not in ("step", "episodes", "gaps", "late_plans",
+                                             "delay_steps") else int(float(v)))
+                 for k, v in row.items()} for row in csv.DictReader(fh)]
