@@ -1,0 +1,107 @@
+# RT-HCP training on the simulated twin: every hyper-parameter, with its default.
+# Loaded by `rthcp train --config config/train.yaml` and by `make demo`; each field is
+# documented (with units) in rthcp_core/config.py, where it is also validated.
+
+algorithm: rthcp
+seed: 0
+delay_steps: 0
+inference_jitter: false
+torch_threads: 1
+
+task:
+  period_s: 0.02
+  episode_steps: 500
+  max_voltage_v: 4.0
+  reset_noise: 0.1
+  rotor_limit_cos: -0.4
+  success_return: 300.0
+
+physics:
+  rotor_length_m: 0.085
+  pendulum_length_m: 0.129
+  rotor_mass_kg: 0.095
+  pendulum_mass_kg: 0.024
+  rotor_inertia_kgm2: 0.0002306
+  pendulum_inertia_kgm2: 0.00013313
+  motor_resistance_ohm: 8.4
+  torque_constant_nm_per_a: 0.042
+  back_emf_v_s_per_rad: 0.042
+  gravity_m_s2: 9.8
+
+twin:
+  substeps: 10
+  rotor_viscous_nms: 0.0005
+  pendulum_viscous_nms: 5.0e-05
+  rotor_coulomb_nm: 0.001
+  pendulum_coulomb_nm: 5.0e-05
+  cable_stiffness_nm_per_rad: 0.0015
+  cable_damping_nms: 0.0002
+  actuator_lag_s: 0.005
+  param_errors:
+    pendulum_mass_kg: 1.08
+    rotor_inertia_kgm2: 1.12
+    pendulum_inertia_kgm2: 1.06
+    motor_resistance_ohm: 1.05
+  encoder_counts: 2048
+  velocity_cutoff_rad_s: 50.0
+  angle_noise_counts: 0.3
+
+model:
+  kind: hybrid
+  hidden_units: 16
+  hidden_layers: 4
+  prior_substeps: 1
+  learning_rate: 0.001
+  batch_size: 256
+  fit_epochs: 30
+  max_fit_steps: 2000
+  rollout_steps: 3
+  aphynity_lambda0: 1.0
+  aphynity_tau: 1.0
+
+td3:
+  hidden_sizes:
+  - 400
+  - 300
+  actor_lr: 0.001
+  critic_lr: 0.001
+  gamma: 0.99
+  tau: 0.005
+  policy_noise: 0.2
+  noise_clip: 0.5
+  policy_delay: 2
+  batch_size: 256
+  exploration_noise_start: 0.5
+  exploration_noise_end: 0.1
+  exploration_decay_steps: 15000
+
+planner:
+  population: 500
+  policy_samples: 50
+  iterations: 3
+  horizon: 5
+  elites: 50
+  temperature: 0.5
+  init_std: 0.5
+  min_std: 0.05
+  policy_noise_std: 0.1
+  gamma: 0.99
+  warm_start: true
+  dtype: float32
+  threads: 1
+  torch_compile: false
+
+schedule:
+  total_steps: 20000
+  learning_starts: 1000
+  updates_per_step: 1
+  model_fit_every: 1000
+  model_fit_first: 500
+  imagination_every: 1000
+  imagination_rollouts: 256
+  imagination_horizon: 10
+  imagination_updates: 500
+  eval_every: 2500
+  eval_episodes: 5
+  final_eval_episodes: 10
+  checkpoint_every: 5000

@@ -1,0 +1,192 @@
+"""Sample efficiency on the twin: RT-HCP vs TD3, steps to return 300, final control quality.
+
+Full study (the issue's target: 3 seeds, d = calibrated and d = 2, all unmodeled effects on):
+
+    .venv/bin/python test/benchmarks/bench_learning.py --seeds 0 1 2 --delays 0 2
+
+Each run is a separate `rthcp train` process with one torch thread; ``--jobs`` run side by
+side. Prints one line per run and a summary table, and writes ``results.json`` and a
+combined learning-curve PNG into ``--out``. Under pytest (``make bench``) a single seed of
+each algorithm runs; set RTHCP_BENCH_SEEDS="0 1 2" for more.
+"""
+from __future__ import annotations
+
+import argparse
+import json
+import math
+import os
+import statistics
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+ROOT = Path(__file__).resolve().parents[2]
+
+
+def _run_dir(out: Path, algorithm: str, delay: int, seed: int) -> Path:
+    return out / f"{algorithm}_d{delay}_s{seed}"
+
+
+def _launch(algorithm: str, delay: int, seed: int, steps: int, out: Path) -> subprocess.Popen:
+    run_dir = _run_dir(out, algorithm, delay, seed)
+    run_dir.mkdir(parents=True, exist_ok=True)
+    cmd = [sys.executable, "-m", "rthcp_core.cli", "train", "--algorithm", algorithm,
+           "--delay", str(delay), "--seed", str(seed), "--steps", str(steps),
+           "--output", str(run_dir), "--quiet", "--fresh"]
+    log = (run_dir / "train.log").open("w")
+    env = dict(os.environ, OMP_NUM_THREADS="1", PYTHONPATH=str(ROOT))
+    return subprocess.Popen(cmd, cwd=ROOT, stdout=log, stderr=subprocess.STDOUT, env=env)
+
+
+def _evaluate(run_dir: Path, episodes: int) -> dict:
+    from rthcp_core.trainer import evaluate
+    checkpoint = sorted((run_dir / "checkpoints").glob("checkpoint_*.pt"))[-1]
+    report = evaluate(checkpoint, episodes, run_dir / "evaluation")
+    return {k: v for k, v in report.items() if k != "per_episode"}
+
+
+def run_study(seeds, delays, algorithms, steps, jobs, out: Path, eval_episodes: int) -> dict:
+    out.mkdir(parents=True, exist_ok=True)
+    queue = [(a, d, s) for a in algorithms for d in (delays if a == "rthcp" else [0])
+             for s in seeds]
+    running: list[tuple[tuple, subprocess.Popen, float]] = []
+    t0 = time.perf_counter()
+    while queue or running:
+        while queue and len(running) < jobs:
+            key = queue.pop(0)
+            running.append((key, _launch(*key, steps, out), time.perf_counter()))
+        time.sleep(2.0)
+        for item in list(running):
+            key, proc, started = item
+            if proc.poll() is not None:
+                running.remove(item)
+                print(f"[{time.perf_counter() - t0:7.0f} s] finished {key} rc={proc.returncode}"
+                      f" in {time.perf_counter() - started:.0f} s", flush=True)
+    runs = []
+    for algorithm in algorithms:
+        for delay in (delays if algorithm == "rthcp" else [0]):
+            for seed in seeds:
+                run_dir = _run_dir(out, algorithm, delay, seed)
+                summary_path = run_dir / "summary.json"
+                if not summary_path.exists():
+                    runs.append({"algorithm": algorithm, "delay_arg": delay, "seed": seed,
+                                 "error": (run_dir / "train.log").read_text()[-2000:]})
+                    continue
+                summary = json.loads(summary_path.read_text())
+                summary["delay_arg"] = delay
+                summary["final_policy"] = _evaluate(run_dir, eval_episodes)
+                runs.append(summary)
+    result = {"date": time.strftime("%Y-%m-%d %H:%M"), "machine": _machine(),
+              "steps": steps, "runs": runs, "groups": _groups(runs)}
+    (out / "results.json").write_text(json.dumps(result, indent=2, default=str))
+    _plot(out, runs)
+    return result
+
+
+def _groups(runs: list[dict]) -> list[dict]:
+    groups = {}
+    for run in runs:
+        if "error" in run:
+            continue
+        groups.setdefault((run["algorithm"], run["delay_arg"]), []).append(run)
+    rows = []
+    for (algorithm, delay), members in sorted(groups.items()):
+        to_300 = [r["steps_to_threshold"] if r["steps_to_threshold"] is not None else math.inf
+                  for r in members]
+        policy = [r["final_policy"] for r in members]
+        rows.append({
+            "algorithm": algorithm, "delay_arg": delay,
+            "delay_steps": sorted({r["delay_steps"] for r in members}),
+            "seeds": len(members),
+            "median_steps_to_300": statistics.median(to_300),
+            "steps_to_300": to_300,
+            "median_best_eval_return": statistics.median(r["best_eval_return"] for r in members),
+            "median_final_eval_return": statistics.median(r["final_eval_return"]
+                                                          for r in members),
+            "median_wall_s": statistics.median(r["wall_s"] for r in members),
+            "swing_up_time_s": [p["swing_up_time_s"]["mean"] for p in policy],
+            "rotor_deviation_max_rad": [p["rotor_deviation_max_rad"]["mean"] for p in policy],
+            "rotor_deviation_mean_rad": [p["rotor_deviation_mean_rad"]["mean"] for p in policy],
+            "final_policy_return": [p["return"]["mean"] for p in policy],
+        })
+    return rows
+
+
+def _plot(out: Path, runs: list[dict]) -> None:
+    import csv
+    from rthcp_core.plots import learning_curve
+    series = {}
+    for run in runs:
+        if "error" in run:
+            continue
+        path = _run_dir(out, run["algorithm"], run["delay_arg"], run["seed"]) / "eval.csv"
+        with path.open() as fh:
+            rows = [{k: float(v) for k, v in row.items()} for row in csv.DictReader(fh)]
+        series[f"{run['algorithm']} d={run['delay_steps']} seed {run['seed']}"] = rows
+    if series:
+        first, *rest = series.items()
+        learning_curve(first[1], out / "learning_curves.png", first[0], 300.0, dict(rest))
+
+
+def _machine() -> str:
+    import platform
+    model = "unknown CPU"
+    try:
+        for line in Path("/proc/cpuinfo").read_text().splitlines():
+            if line.startswith("model name"):
+                model = line.split(":", 1)[1].strip()
+                break
+    except OSError:
+        pass
+    return f"{model}, {os.cpu_count()} cores, {platform.system()} {platform.release()}"
+
+
+def _print(result: dict) -> None:
+    print(f"\nlearning benchmark ({result['date']}, {result['machine']}), "
+          f"{result['steps']} steps per run")
+    print(f"{'algorithm':>9} {'d':>5} {'seeds':>5} {'median steps->300':>18} "
+          f"{'steps->300 per seed':>24} {'best eval':>9} {'swing-up s':>18} {'rotor max rad':>18}"
+          f" {'wall s':>7}")
+    for g in result["groups"]:
+        print(f"{g['algorithm']:>9} {str(g['delay_steps']):>5} {g['seeds']:>5} "
+              f"{g['median_steps_to_300']:>18} {str(g['steps_to_300']):>24} "
+              f"{g['median_best_eval_return']:9.1f} "
+              f"{str([round(x, 2) for x in g['swing_up_time_s']]):>18} "
+              f"{str([round(x, 2) for x in g['rotor_deviation_max_rad']]):>18} "
+              f"{g['median_wall_s']:7.0f}")
+    for run in result["runs"]:
+        if "error" in run:
+            print(f"FAILED {run['algorithm']} d={run['delay_arg']} seed {run['seed']}:\n"
+                  f"{run['error']}")
+
+
+def test_learning_benchmark(tmp_path):
+    seeds = [int(s) for s in os.environ.get("RTHCP_BENCH_SEEDS", "0").split()]
+    steps = int(os.environ.get("RTHCP_BENCH_STEPS", "20000"))
+    result = run_study(seeds, [0], ["rthcp", "td3"], steps, jobs=2, out=tmp_path,
+                       eval_episodes=10)
+    _print(result)
+    assert all("error" not in run for run in result["runs"])
+
+
+def main(argv=None) -> int:
+    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    parser.add_argument("--seeds", type=int, nargs="+", default=[0, 1, 2])
+    parser.add_argument("--delays", type=int, nargs="+", default=[0, 2],
+                        help="RT-HCP d values; 0 = calibrated H_e,min (TD3 always calibrates)")
+    parser.add_argument("--algorithms", nargs="+", default=["rthcp", "td3"])
+    parser.add_argument("--steps", type=int, default=20000)
+    parser.add_argument("--jobs", type=int, default=2)
+    parser.add_argument("--eval-episodes", type=int, default=10)
+    parser.add_argument("--out", default=str(ROOT / "runs" / "bench_learning"))
+    args = parser.parse_args(argv)
+    result = run_study(args.seeds, args.delays, args.algorithms, args.steps, args.jobs,
+                       Path(args.out), args.eval_episodes)
+    _print(result)
+    return 0
+
+
+if __name__ == "__main__":
+    sys.path.insert(0, str(ROOT))
+    sys.exit(main())

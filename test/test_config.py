@@ -1,0 +1,57 @@
+"""Configs: YAML loading, unknown keys and invalid values refused with field and value named."""
+from pathlib import Path
+
+import pytest
+
+from rthcp_core.config import (ConfigError, PlannerConfig, RunConfig, TaskConfig, TwinConfig,
+                               from_dict, load_config, to_dict)
+
+CONFIG_DIR = Path(__file__).resolve().parents[1] / "config"
+
+
+@pytest.mark.parametrize("data, message", [
+    ({"task": {"period_s": 0}}, "TaskConfig.period_s = 0"),
+    ({"task": {"period_s": -0.02}}, "TaskConfig.period_s = -0.02"),
+    ({"planner": {"horizon": 0}}, "PlannerConfig.horizon = 0"),
+    ({"planner": {"elites": 600}}, "PlannerConfig.elites = 600: must be <= population (500)"),
+    ({"planner": {"policy_samples": 501}}, "PlannerConfig.policy_samples = 501"),
+    ({"planner": {"horizn": 5}}, "unknown key(s) ['horizn']"),
+    ({"colour": "red"}, "unknown key(s) ['colour']"),
+    ({"planner": {"horizon": "five"}}, "RunConfig.planner.horizon = 'five': must be an integer"),
+    ({"planner": {"warm_start": 1}}, "must be true or false"),
+    ({"algorithm": "ppo"}, "RunConfig.algorithm = 'ppo'"),
+    ({"twin": {"param_errors": {"mass": 1.1}}}, "TwinConfig.param_errors = 'mass'"),
+    ({"td3": {"gamma": 1.5}}, "TD3Config.gamma = 1.5"),
+    ({"model": {"kind": "ensemble"}}, "ModelConfig.kind = 'ensemble'"),
+])
+def test_invalid_values_are_refused_naming_field_and_value(data, message):
+    with pytest.raises(ConfigError) as info:
+        from_dict(RunConfig, data)
+    assert message in str(info.value)
+
+
+def test_yaml_round_trip(tmp_path):
+    import yaml
+    config = RunConfig(seed=3, planner=PlannerConfig(horizon=7), twin=TwinConfig.ideal())
+    path = tmp_path / "run.yaml"
+    path.write_text(yaml.safe_dump(to_dict(config)))
+    assert load_config(path) == config
+
+
+def test_missing_and_malformed_files_are_named(tmp_path):
+    with pytest.raises(ConfigError, match="not found"):
+        load_config(tmp_path / "nope.yaml")
+    bad = tmp_path / "bad.yaml"
+    bad.write_text("planner: [unclosed")
+    with pytest.raises(ConfigError, match="not valid YAML"):
+        load_config(bad)
+
+
+def test_shipped_training_config_loads():
+    config = load_config(CONFIG_DIR / "train.yaml")
+    assert isinstance(config, RunConfig)
+    assert config.task == TaskConfig()
+
+
+def test_ints_are_accepted_for_floats():
+    assert from_dict(TaskConfig, {"max_voltage_v": 4}).max_voltage_v == 4.0
