@@ -141,7 +141,8 @@ def bench_plan(cfg: PlannerConfig | None = None, *, task: TaskConfig | None = No
     """Planner latency vs its floor, measured interleaved in one run (JSON-able dict).
 
     ``ratio`` = planner p99 / floor p50, the issue's criterion (<= 1.25 at the paper's
-    settings); ``ratio_p50`` compares medians. Networks and model carry untrained weights:
+    settings); ``ratio_p50`` compares medians and ``ratio_p99`` tails (on a loaded machine
+    the floor's own p99 / p50 can exceed 1.25). Networks and model carry untrained weights:
     the cost of a plan does not depend on their values.
     """
     from rthcp_core.model import make_model
@@ -193,6 +194,7 @@ def bench_plan(cfg: PlannerConfig | None = None, *, task: TaskConfig | None = No
         "floor_ms": floor_stats["p50_ms"], "floor_p99_ms": floor_stats["p99_ms"],
         "ratio": plan_stats["p99_ms"] / floor_stats["p50_ms"],
         "ratio_p50": plan_stats["p50_ms"] / floor_stats["p50_ms"],
+        "ratio_p99": plan_stats["p99_ms"] / floor_stats["p99_ms"],   # tails vs tails
         "dtype": cfg.dtype, "threads": cfg.threads, "population": cfg.population,
         "policy_samples": cfg.policy_samples, "iterations": cfg.iterations,
         "horizon": cfg.horizon, "elites": cfg.elites, "pending_steps": pending_steps,

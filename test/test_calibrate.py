@@ -68,7 +68,8 @@ def test_table_accepts_a_factory_and_refuses_bad_horizons() -> None:
 def test_bench_plan_dict_is_json_and_consistent() -> None:
     out = bench_plan(TINY, td3_cfg=TINY_NETS, n=6, warmup=2)
     json.dumps(out)
-    for key in ("p50_ms", "p99_ms", "floor_ms", "floor_p99_ms", "ratio", "ratio_p50"):
+    for key in ("p50_ms", "p99_ms", "floor_ms", "floor_p99_ms", "ratio", "ratio_p50",
+                "ratio_p99"):
         assert out[key] > 0
     assert out["ratio"] == pytest.approx(out["p99_ms"] / out["floor_ms"])
     assert (out["dtype"], out["threads"], out["population"], out["horizon"]) == \
