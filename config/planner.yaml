@@ -6,6 +6,7 @@ planner:
     calibration_plans: 50       # plans timed at start-up when delay_steps is 0
     calibration_margin: 1.5     # d = H_e,min(1.5 x T_i p99): the live graph is busier than the calibration
     explore_without_episode: true
+    realtime_priority: 40       # SCHED_FIFO, below the bridge (50) and executor (45); 0 = normal
     diagnostics_period_s: 1.0
     algorithm: rthcp            # rthcp | td3
     seed: 0

@@ -326,7 +326,7 @@ class DecisionSchedule:
 class Rolling:
     """The last ``window`` values of a measurement and their percentiles (for /diagnostics)."""
 
-    def __init__(self, window: int = 3000) -> None:
+    def __init__(self, window: int = 20000) -> None:
         self._values: deque[float] = deque(maxlen=window)
         self.count = 0
 
@@ -524,9 +524,12 @@ class ExecutorParams:
     run_config: str = ""                 # RunConfig YAML (task.period_s, task.max_voltage_v)
     out_of_bounds: str = "clamp"         # plan efforts beyond V_max: "clamp" (count) | "refuse"
     fallback_voltage_v: float = 0.0      # sent on a tick no plan covers (a gap)
+    realtime_priority: int = 0           # SCHED_FIFO priority of the node's threads (0 = normal)
     diagnostics_period_s: float = 1.0    # /diagnostics publication period
 
     def __post_init__(self) -> None:
+        _require(0 <= self.realtime_priority <= 99, "realtime_priority", self.realtime_priority,
+                 "must lie in [0, 99]")
         _require(self.out_of_bounds in ("clamp", "refuse"), "out_of_bounds", self.out_of_bounds,
                  "must be 'clamp' or 'refuse'")
         _require(math.isfinite(self.fallback_voltage_v), "fallback_voltage_v",
@@ -543,9 +546,12 @@ class PlannerParams:
     calibration_plans: int = 50          # plans timed at start-up when delay_steps is 0
     calibration_margin: float = 1.5      # d = H_e,min(margin * T_i p99): the live graph is busier
     explore_without_episode: bool = True  # before any episode record: training (noise on)
+    realtime_priority: int = 0           # SCHED_FIFO priority of the node's threads (0 = normal)
     diagnostics_period_s: float = 1.0    # /diagnostics publication period
 
     def __post_init__(self) -> None:
+        _require(0 <= self.realtime_priority <= 99, "realtime_priority", self.realtime_priority,
+                 "must lie in [0, 99]")
         _require(self.calibration_plans >= 5, "calibration_plans", self.calibration_plans,
                  "must be >= 5")
         _require(isinstance(self.calibration_margin, (int, float))

@@ -16,7 +16,6 @@ the next starts after the reset (the twin restarts at rest; the robot runs Homin
 from __future__ import annotations
 
 import json
-import os
 import sys
 import threading
 import time
@@ -94,15 +93,8 @@ class BridgeNode(Node):
         self.diagnostics = common.Diagnostics(self, self.params.diagnostics_period_s,
                                               self.collect)
         sys.setswitchinterval(0.0005)   # the tick thread must get the GIL back quickly
-        self.realtime = False
-        priority = self.params.realtime_priority
-        if priority:   # this thread (the executor's) and the tick thread inherit it
-            try:
-                os.sched_setscheduler(0, os.SCHED_FIFO, os.sched_param(priority))
-                self.realtime = True
-            except (PermissionError, OSError) as err:
-                self.get_logger().warning(f"realtime_priority = {priority}: not granted "
-                                          f"({err}); ticking at normal priority")
+        # the executor thread (this one) and the tick thread inherit it
+        self.realtime = common.set_realtime(self, self.params.realtime_priority)
         self._thread = threading.Thread(target=self._loop, name="bridge-tick", daemon=True)
         self._thread.start()
         self.get_logger().info(f"bridge ready: backend {self.params.backend}, dt "

@@ -9,6 +9,7 @@ invalid or unknown parameter makes the node exit (status 2) with the parameter a
 from __future__ import annotations
 
 import dataclasses
+import os
 import signal
 import sys
 import time
@@ -149,6 +150,20 @@ class Diagnostics:
         array = DiagnosticArray(status=[status])
         array.header.stamp = self.node.get_clock().now().to_msg()
         self.publisher.publish(array)
+
+
+def set_realtime(node: Node, priority: int) -> bool:
+    """SCHED_FIFO for the calling thread and the threads it starts later (call it in
+    ``__init__`` before starting any); False, with a warning, where it is not permitted."""
+    if not priority:
+        return False
+    try:
+        os.sched_setscheduler(0, os.SCHED_FIFO, os.sched_param(priority))
+    except (PermissionError, OSError, AttributeError) as err:
+        node.get_logger().warning(f"realtime_priority = {priority}: not granted ({err}); "
+                                  "running at normal priority")
+        return False
+    return True
 
 
 def now_ns(node: Node) -> int:

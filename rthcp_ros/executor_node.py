@@ -39,6 +39,7 @@ class ExecutorNode(Node):
                                        self.params.out_of_bounds)
         except InvalidInput as err:
             raise ConfigError(str(err)) from None
+        self.realtime = common.set_realtime(self, self.params.realtime_priority)
         self.refused_states = 0
         self.plan_latency_ms = Rolling()   # state stamp -> plan received
         self.state_age_ms = Rolling()      # state stamp -> state received
@@ -99,6 +100,7 @@ class ExecutorNode(Node):
 
     def values(self) -> dict:
         return {**self.logic.counters(), "states_refused": self.refused_states,
+                "realtime": self.realtime,
                 "plan_latency_ms_p50": self.plan_latency_ms.percentile(50),
                 "plan_latency_ms_p99": self.plan_latency_ms.percentile(99),
                 "plan_latency_ms_max": self.plan_latency_ms.max(),

@@ -63,6 +63,8 @@ class PlannerNode(Node):
         self.params, self.run, _ = common.declare_node_parameters(self, PlannerParams,
                                                                   RUN_SECTIONS)
         run = self.run
+        # before any thread starts: the worker and the loader inherit it
+        self.realtime = common.set_realtime(self, self.params.realtime_priority)
         torch.set_num_threads(run.torch_threads)
         self.task = run.task
         self.period_s = run.task.period_s
@@ -296,6 +298,7 @@ class PlannerNode(Node):
 
     def values(self) -> dict:
         return {"algorithm": self.run.algorithm, "d": self.delay_steps,
+                "realtime": self.realtime,
                 "horizon": self.run.planner.horizon,
                 "t_i_ms_p50": self.plan_times_ms.percentile(50),
                 "t_i_ms_p99": self.plan_times_ms.percentile(99),
