@@ -1,0 +1,93 @@
+"""Training smoke runs on the twin: RT-HCP beats a random policy; outputs, resume, CLI."""
+import csv
+import dataclasses
+import json
+
+import numpy as np
+import pytest
+
+from rthcp_core import cli
+from rthcp_core.config import (ModelConfig, PlannerConfig, RunConfig, ScheduleConfig,
+                               TD3Config)
+from rthcp_core.trainer import evaluate, train
+from rthcp_core.twin import make_env
+
+SMOKE = RunConfig(
+    seed=0, delay_steps=1,
+    planner=PlannerConfig(population=120, policy_samples=20, elites=12),
+    td3=TD3Config(hidden_sizes=[64, 64], batch_size=128),
+    model=ModelConfig(max_fit_steps=200),
+    schedule=ScheduleConfig(total_steps=1500, learning_starts=500, model_fit_first=500,
+                            model_fit_every=500, imagination_every=500,
+                            imagination_rollouts=128, imagination_updates=100,
+                            eval_every=1500, eval_episodes=2, checkpoint_every=1000))
+
+
+def _random_policy_return(config: RunConfig, episodes: int = 3) -> float:
+    env = make_env(config)
+    rng = np.random.default_rng(0)
+    returns = []
+    for episode in range(episodes):
+        env.reset(seed=episode)
+        total, done = 0.0, False
+        while not done:
+            _, reward, term, trunc, _ = env.step(rng.uniform(-1, 1, size=1).astype(np.float32))
+            total += reward
+            done = term or trunc
+        returns.append(total)
+    return float(np.mean(returns))
+
+
+@pytest.fixture(scope="module")
+def smoke_run(tmp_path_factory):
+    out = tmp_path_factory.mktemp("smoke")
+    summary = train(SMOKE, out, progress=False)
+    return out, summary
+
+
+def test_smoke_run_beats_a_random_policy(smoke_run):
+    _, summary = smoke_run
+    assert summary["final_eval_return"] > 1.3 * _random_policy_return(SMOKE)
+
+
+def test_smoke_run_leaves_curve_csv_checkpoints_and_summary(smoke_run):
+    out, summary = smoke_run
+    rows = list(csv.DictReader((out / "eval.csv").open()))
+    assert [int(r["step"]) for r in rows][0] == 0 and len(rows) >= 2
+    assert (out / "learning_curve.png").stat().st_size > 1000
+    assert sorted(p.name for p in (out / "checkpoints").glob("*.pt"))
+    assert json.loads((out / "summary.json").read_text())["steps"] == summary["steps"]
+    assert summary["learner"]["model_fits"] >= 1 and summary["learner"]["td3_updates"] > 0
+    assert all(int(r["gaps"]) == 0 for r in rows)
+
+
+def test_resume_continues_from_the_last_checkpoint(smoke_run, tmp_path):
+    out, summary = smoke_run
+    longer = dataclasses.replace(SMOKE, schedule=dataclasses.replace(SMOKE.schedule,
+                                                                     total_steps=2000))
+    resumed = train(longer, out, progress=False)
+    assert resumed["steps"] >= 2000
+    assert resumed["episodes"] > summary["episodes"]
+
+
+def test_evaluate_reports_table_two_figures(smoke_run, tmp_path):
+    out, _ = smoke_run
+    checkpoint = sorted((out / "checkpoints").glob("*.pt"))[-1]
+    report = evaluate(checkpoint, 2, tmp_path)
+    assert set(report) >= {"return", "swing_up_time_s", "rotor_deviation_max_rad", "gaps"}
+    assert (tmp_path / "trajectory.png").exists()
+
+
+def test_cli_refuses_an_invalid_config_naming_it(tmp_path, capsys):
+    bad = tmp_path / "bad.yaml"
+    bad.write_text("planner:\n  elites: 900\n")
+    assert cli.main(["train", "--config", str(bad), "--output", str(tmp_path / "o")]) == 2
+    assert "PlannerConfig.elites = 900" in capsys.readouterr().err
+
+
+def test_cli_refuses_a_corrupt_checkpoint(tmp_path):
+    from rthcp_core.checkpoint import CheckpointError
+    bad = tmp_path / "checkpoint_00000001.pt"
+    bad.write_bytes(b"not a checkpoint")
+    with pytest.raises(CheckpointError, match="checkpoint_00000001.pt"):
+        cli.main(["evaluate", str(bad), "--output", str(tmp_path)])
