@@ -4,7 +4,7 @@ VENV := .venv
 PY := $(VENV)/bin/python
 STAMP := $(VENV)/.installed
 
-.PHONY: venv demo test bench clean
+.PHONY: venv demo test bench bench-learning clean
 
 venv: $(STAMP)
 
@@ -22,8 +22,13 @@ demo: venv
 test: venv
 	$(PY) -m pytest -q test --ignore=test/benchmarks
 
+# Speed and learning benchmarks; they print their figures (record them in BENCHMARKS.md).
+# The full learning study (3 seeds, d = 1 and 2) is `make bench-learning` (about 2 h).
 bench: venv
-	$(PY) -m pytest -q -s test/benchmarks
+	$(PY) -m pytest -q -s $(sort $(wildcard test/benchmarks/bench_*.py))
+
+bench-learning: venv
+	$(PY) test/benchmarks/bench_learning.py --seeds 0 1 2 --delays 1 2 --steps 20000
 
 clean:
 	rm -rf build install log runs .pytest_cache

@@ -28,9 +28,14 @@ def _run_config(args) -> RunConfig:
     if getattr(args, "jitter", False):
         overrides["inference_jitter"] = True
     config = dataclasses.replace(config, **overrides)
+    schedule = {}
     if getattr(args, "steps", None) is not None:
-        config = dataclasses.replace(
-            config, schedule=dataclasses.replace(config.schedule, total_steps=args.steps))
+        schedule["total_steps"] = args.steps
+    if getattr(args, "stop_return", None) is not None:
+        schedule["stop_return"] = args.stop_return
+    if schedule:
+        config = dataclasses.replace(config,
+                                     schedule=dataclasses.replace(config.schedule, **schedule))
     return config
 
 
@@ -104,6 +109,8 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--delay", type=int, help="d = H_e; 0 = calibrate from measured T_i")
     p.add_argument("--jitter", action="store_true",
                    help="draw each inference time from the measured distribution")
+    p.add_argument("--stop-return", type=float,
+                   help="stop once an evaluation reaches this mean return (0 = never)")
     p.add_argument("--output", help="output directory (default runs/<algorithm>_seed<seed>)")
     p.add_argument("--fresh", action="store_true", help="ignore checkpoints in --output")
     p.add_argument("--quiet", action="store_true", help="no progress bar")

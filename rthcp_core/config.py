@@ -234,13 +234,14 @@ class ScheduleConfig:
     eval_episodes: int = 5
     final_eval_episodes: int = 10
     checkpoint_every: int = 5000
+    stop_return: float = 0.0             # end early once an evaluation reaches it (0 = never)
 
     def __post_init__(self) -> None:
         _positive(self, "total_steps", "updates_per_step", "model_fit_every", "eval_every",
                   "eval_episodes", "final_eval_episodes", "checkpoint_every",
                   "imagination_every", "imagination_horizon")
         _non_negative(self, "learning_starts", "model_fit_first", "imagination_rollouts",
-                      "imagination_updates")
+                      "imagination_updates", "stop_return")
 
 
 @dataclass

@@ -158,11 +158,13 @@ def train(config: RunConfig, output_dir: str | Path, progress: bool = True,
             if bar is not None:
                 bar.set_postfix(eval=f"{rows[-1]['eval_return_mean']:.0f}",
                                 last=f"{train_return:.0f}")
-        if step >= next_ckpt or step >= sched.total_steps:
+        done = step >= sched.total_steps or (
+            bool(rows) and 0 < sched.stop_return <= rows[-1]["eval_return_mean"])
+        if step >= next_ckpt or done:
             save_checkpoint(out / "checkpoints" / f"checkpoint_{step:08d}.pt",
                             learner.checkpoint_payload(step, episode))
             next_ckpt = step + sched.checkpoint_every
-        if step >= sched.total_steps:
+        if done:
             break
         result = runner.run_episode(explore=True, seed=config.seed * 100_003 + episode,
                                     on_transition=on_transition, on_step=on_step)

@@ -28,34 +28,44 @@ def _run_dir(out: Path, algorithm: str, delay: int, seed: int) -> Path:
     return out / f"{algorithm}_d{delay}_s{seed}"
 
 
-def _launch(algorithm: str, delay: int, seed: int, steps: int, out: Path) -> subprocess.Popen:
+def _launch(algorithm: str, delay: int, seed: int, steps: int, out: Path,
+            stop_return: float) -> subprocess.Popen:
     run_dir = _run_dir(out, algorithm, delay, seed)
     run_dir.mkdir(parents=True, exist_ok=True)
     cmd = [sys.executable, "-m", "rthcp_core.cli", "train", "--algorithm", algorithm,
            "--delay", str(delay), "--seed", str(seed), "--steps", str(steps),
-           "--output", str(run_dir), "--quiet", "--fresh"]
+           "--stop-return", str(stop_return), "--output", str(run_dir), "--quiet", "--fresh"]
     log = (run_dir / "train.log").open("w")
     env = dict(os.environ, OMP_NUM_THREADS="1", PYTHONPATH=str(ROOT))
     return subprocess.Popen(cmd, cwd=ROOT, stdout=log, stderr=subprocess.STDOUT, env=env)
 
 
 def _evaluate(run_dir: Path, episodes: int) -> dict:
+    """Final-policy figures of a run, computed once and kept in final_policy.json."""
     from rthcp_core.trainer import evaluate
+    cached = run_dir / "final_policy.json"
+    if cached.exists():
+        return json.loads(cached.read_text())
     checkpoint = sorted((run_dir / "checkpoints").glob("checkpoint_*.pt"))[-1]
     report = evaluate(checkpoint, episodes, run_dir / "evaluation")
-    return {k: v for k, v in report.items() if k != "per_episode"}
+    result = {k: v for k, v in report.items() if k != "per_episode"}
+    cached.write_text(json.dumps(result, default=str))
+    return result
 
 
-def run_study(seeds, delays, algorithms, steps, jobs, out: Path, eval_episodes: int) -> dict:
+def run_study(seeds, delays, algorithms, steps, jobs, out: Path, eval_episodes: int,
+              stop_return: float = 0.0) -> dict:
+    """Runs every (algorithm, d, seed) that has no summary.json yet in ``out``, then reports."""
     out.mkdir(parents=True, exist_ok=True)
     queue = [(a, d, s) for a in algorithms for d in (delays if a == "rthcp" else [0])
-             for s in seeds]
+             for s in seeds if not (_run_dir(out, a, d, s) / "summary.json").exists()]
     running: list[tuple[tuple, subprocess.Popen, float]] = []
     t0 = time.perf_counter()
     while queue or running:
         while queue and len(running) < jobs:
             key = queue.pop(0)
-            running.append((key, _launch(*key, steps, out), time.perf_counter()))
+            running.append((key, _launch(*key, steps, out, stop_return),
+                            time.perf_counter()))
         time.sleep(2.0)
         for item in list(running):
             key, proc, started = item
@@ -75,7 +85,9 @@ def run_study(seeds, delays, algorithms, steps, jobs, out: Path, eval_episodes: 
                     continue
                 summary = json.loads(summary_path.read_text())
                 summary["delay_arg"] = delay
-                summary["final_policy"] = _evaluate(run_dir, eval_episodes)
+                stopped = summary["steps"] < steps
+                summary["stopped_at_threshold"] = stopped
+                summary["final_policy"] = None if stopped else _evaluate(run_dir, eval_episodes)
                 runs.append(summary)
     result = {"date": time.strftime("%Y-%m-%d %H:%M"), "machine": _machine(),
               "steps": steps, "runs": runs, "groups": _groups(runs)}
@@ -94,7 +106,7 @@ def _groups(runs: list[dict]) -> list[dict]:
     for (algorithm, delay), members in sorted(groups.items()):
         to_300 = [r["steps_to_threshold"] if r["steps_to_threshold"] is not None else math.inf
                   for r in members]
-        policy = [r["final_policy"] for r in members]
+        policy = [r["final_policy"] for r in members if r["final_policy"] is not None]
         rows.append({
             "algorithm": algorithm, "delay_arg": delay,
             "delay_steps": sorted({r["delay_steps"] for r in members}),
@@ -179,10 +191,12 @@ def main(argv=None) -> int:
     parser.add_argument("--steps", type=int, default=20000)
     parser.add_argument("--jobs", type=int, default=2)
     parser.add_argument("--eval-episodes", type=int, default=10)
+    parser.add_argument("--stop-return", type=float, default=0.0,
+                        help="end runs once an evaluation reaches this (steps-to-300 only)")
     parser.add_argument("--out", default=str(ROOT / "runs" / "bench_learning"))
     args = parser.parse_args(argv)
     result = run_study(args.seeds, args.delays, args.algorithms, args.steps, args.jobs,
-                       Path(args.out), args.eval_episodes)
+                       Path(args.out), args.eval_episodes, args.stop_return)
     _print(result)
     return 0
 
