@@ -20,6 +20,7 @@ import sys
 import threading
 import time
 
+from rclpy.duration import Duration
 from rclpy.node import Node
 from sensor_msgs.msg import JointState
 from std_msgs.msg import Float64MultiArray, String
@@ -27,7 +28,7 @@ from std_srvs.srv import Trigger
 
 from rthcp_core import task as task_fn
 from rthcp_core.bag import EpisodeEvent
-from rthcp_core.config import SafetyConfig, SerialConfig
+from rthcp_core.config import ConfigError, SafetyConfig, SerialConfig
 from rthcp_core.ros_logic import BridgeParams, Rolling, TickJitter, joint_state_fields, \
     ns_to_stamp
 from rthcp_core.safety import HomingRoutine, SafetyLayer
@@ -59,7 +60,12 @@ class BridgeNode(Node):
         else:
             from rthcp_core.backends import SerialBackend
             self.backend = SerialBackend(extras["serial"], self.safety_config.max_voltage_v)
-        self.backend.open()   # raises DeviceError naming the port when it cannot
+        try:
+            self.backend.open()
+        except Exception as err:  # noqa: BLE001 - DeviceError, OSError: say which parameter
+            where = (f"serial.port = {extras['serial'].port!r}" if self.params.backend == "serial"
+                     else f"backend = {self.params.backend!r}")
+            raise ConfigError(f"{where}: cannot open the device: {err}") from None
 
         self._lock = threading.Lock()
         self._stop = threading.Event()
@@ -310,6 +316,9 @@ class BridgeNode(Node):
         if self._thread.is_alive():
             self._thread.join(timeout=1.0)
         self.backend.close()   # 0 V first, then release
+        # reliable delivery of the last states and records before the writers go away
+        for publisher in (self.state_pub, self.episode_pub):
+            publisher.wait_for_all_acked(Duration(seconds=1.0))
         print("SUMMARY " + json.dumps({"node": "bridge", **self.values(),
                                        "trips": dict(self.safety.trips)}), flush=True)
 

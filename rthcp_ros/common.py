@@ -9,6 +9,7 @@ invalid or unknown parameter makes the node exit (status 2) with the parameter a
 from __future__ import annotations
 
 import dataclasses
+import gc
 import os
 import signal
 import sys
@@ -153,12 +154,19 @@ class Diagnostics:
 
 
 def set_realtime(node: Node, priority: int) -> bool:
-    """SCHED_FIFO for the calling thread and the threads it starts later (call it in
-    ``__init__`` before starting any); False, with a warning, where it is not permitted."""
+    """SCHED_FIFO at ``priority`` for every thread of this process: the ones that exist (the
+    middleware's receive threads too, or they would queue behind a busy planner) and, through
+    the calling thread, the ones started later. False, with a warning, where not permitted."""
     if not priority:
         return False
+    param = os.sched_param(priority)
     try:
-        os.sched_setscheduler(0, os.SCHED_FIFO, os.sched_param(priority))
+        os.sched_setscheduler(0, os.SCHED_FIFO, param)
+        for tid in os.listdir("/proc/self/task"):
+            try:
+                os.sched_setscheduler(int(tid), os.SCHED_FIFO, param)
+            except ProcessLookupError:   # a thread that just ended
+                pass
     except (PermissionError, OSError, AttributeError) as err:
         node.get_logger().warning(f"realtime_priority = {priority}: not granted ({err}); "
                                   "running at normal priority")
@@ -218,6 +226,7 @@ def run_node(prog: str, summary: str, params_cls: type, run_sections: Sequence[s
     status = 0
     try:
         node = factory()
+        gc.freeze()   # start-up objects (torch, messages) never scanned again: short GC pauses
         executor = (SingleThreadedExecutor() if threads <= 1
                     else MultiThreadedExecutor(num_threads=threads))
         executor.add_node(node)

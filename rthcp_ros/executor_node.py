@@ -12,6 +12,7 @@ from __future__ import annotations
 import json
 import sys
 
+from rclpy.duration import Duration
 from rclpy.node import Node
 from sensor_msgs.msg import JointState
 from std_msgs.msg import Float64MultiArray, String
@@ -115,6 +116,7 @@ class ExecutorNode(Node):
         return common.Diagnostics.OK, "no gaps", values
 
     def close(self) -> None:
+        self.command_pub.wait_for_all_acked(Duration(seconds=1.0))   # the last commands
         print("SUMMARY " + json.dumps({"node": "executor", **self.values()}), flush=True)
 
 

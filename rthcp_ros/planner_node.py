@@ -27,6 +27,7 @@ from dataclasses import dataclass
 import numpy as np
 import torch
 from builtin_interfaces.msg import Duration
+from rclpy.duration import Duration as RclDuration
 from rclpy.node import Node
 from sensor_msgs.msg import JointState
 from std_msgs.msg import String
@@ -103,6 +104,7 @@ class PlannerNode(Node):
         self.refused_states = 0
         self.swaps = 0
         self.swap_failures = 0
+        self.decision_failures = 0           # decisions that raised (no plan was sent)
         self.load_ms = Rolling()
         self._job: _Job | None = None
         self._reset_warm_start = False
@@ -267,6 +269,7 @@ class PlannerNode(Node):
             try:
                 self._decide(job, reset)
             except Exception as err:  # noqa: BLE001 - log, keep the node alive, no plan sent
+                self.decision_failures += 1
                 self.get_logger().error(f"decision at tick {job.tick} failed: "
                                         f"{type(err).__name__}: {err}")
             finally:
@@ -304,6 +307,7 @@ class PlannerNode(Node):
                 "t_i_ms_p99": self.plan_times_ms.percentile(99),
                 "t_i_ms_max": self.plan_times_ms.max(),
                 "decisions": self.schedule.decisions, "late_decisions": self.schedule.late,
+                "decision_failures": self.decision_failures,
                 "explore": self.explore, "active": self.active,
                 "noise_std": (self.agent.exploration_std(max(self.train_ticks,
                                                              self.learner_step))
@@ -315,6 +319,9 @@ class PlannerNode(Node):
 
     def collect(self):
         values = self.values()
+        if self.decision_failures:
+            return (common.Diagnostics.ERROR, f"{self.decision_failures} decisions failed",
+                    values)
         if self.schedule.late:
             return (common.Diagnostics.WARN, f"{self.schedule.late} decisions late "
                     f"(T_i p99 {values['t_i_ms_p99']:.1f} ms vs d dt "
@@ -329,6 +336,7 @@ class PlannerNode(Node):
             self._load_cond.notify_all()
         self._worker.join(timeout=2.0)
         self._loader.join(timeout=2.0)
+        self.plan_pub.wait_for_all_acked(RclDuration(seconds=1.0))
         print("SUMMARY " + json.dumps({"node": "planner", **self.values()}), flush=True)
 
 

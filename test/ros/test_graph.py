@@ -52,6 +52,7 @@ def test_graph_runs_records_and_swaps_weights_without_gaps(graph, probe, tmp_pat
     assert executor["plans_refused"] == 0 and executor["states_refused"] == 0
     assert executor["played"] > 0.8 * RUN_S / 0.02, executor
     assert planner["swaps"] == 1 and planner["checkpoint_version"] == 5, planner
+    assert planner["decision_failures"] == 0, planner
     assert planner["decisions"] > RUN_S / 0.02 / (planner["d"] + 2), planner
     assert bridge["ticks"] > 0.8 * RUN_S / 0.02 and bridge["episodes_done"] >= 2, bridge
     assert bridge["trips"].get("command_timeout", 0) <= 1, bridge   # at most before start
