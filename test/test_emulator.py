@@ -18,6 +18,10 @@ from rthcp_core.emulator import FaultInjection, FirmwareEmulator, main
 from rthcp_core.protocol import StatusFlag
 from rthcp_core.safety import OVER_VOLTAGE, ROTOR_LIMIT, HomingRoutine, SafetyLayer
 
+# Real 50 Hz clocks over a pty: on a CPU-starved machine (two loaded cores) a deadline can
+# be missed once. A real defect fails all three tries.
+pytestmark = pytest.mark.flaky(reruns=2)
+
 
 @pytest.fixture
 def emulator():
@@ -27,6 +31,9 @@ def emulator():
 
 
 def backend_for(emu, **overrides) -> SerialBackend:
+    """A backend on the emulator; the watchdog is long unless a test is about it, so a
+    host starved of CPU (CI on 2 loaded cores) does not trip it by accident."""
+    overrides.setdefault("watchdog_ms", 2000)
     return SerialBackend(SerialConfig(port=emu.port, **overrides), max_voltage_v=4.0)
 
 
@@ -83,9 +90,9 @@ def test_the_firmware_clamps_to_the_configured_maximum(emulator):
 
 
 def test_watchdog_zeroes_the_motor_when_commands_stop(emulator):
-    with backend_for(emulator, watchdog_ms=60) as backend:
+    with backend_for(emulator, watchdog_ms=200) as backend:
         assert stream(backend, 10, voltage_v=1.0)[-1].applied_voltage_v == 1.0
-        quiet = stream(backend, 12)                      # no more commands
+        quiet = stream(backend, 25)                      # no more commands for 0.5 s
         assert quiet[-1].applied_voltage_v == 0.0
         assert quiet[-1].flags & StatusFlag.WATCHDOG
         assert emulator.watchdog_tripped

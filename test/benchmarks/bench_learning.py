@@ -24,6 +24,11 @@ from pathlib import Path
 ROOT = Path(__file__).resolve().parents[2]
 
 
+def _delays(algorithm: str, delays: list[int]) -> list[int]:
+    """TD3 always runs with d = 1: its act() takes well under a period (the paper's 0.8)."""
+    return delays if algorithm == "rthcp" else [1]
+
+
 def _run_dir(out: Path, algorithm: str, delay: int, seed: int) -> Path:
     return out / f"{algorithm}_d{delay}_s{seed}"
 
@@ -57,7 +62,7 @@ def run_study(seeds, delays, algorithms, steps, jobs, out: Path, eval_episodes: 
               stop_return: float = 0.0) -> dict:
     """Runs every (algorithm, d, seed) that has no summary.json yet in ``out``, then reports."""
     out.mkdir(parents=True, exist_ok=True)
-    queue = [(a, d, s) for a in algorithms for d in (delays if a == "rthcp" else [0])
+    queue = [(a, d, s) for a in algorithms for d in _delays(a, delays)
              for s in seeds if not (_run_dir(out, a, d, s) / "summary.json").exists()]
     running: list[tuple[tuple, subprocess.Popen, float]] = []
     t0 = time.perf_counter()
@@ -75,7 +80,7 @@ def run_study(seeds, delays, algorithms, steps, jobs, out: Path, eval_episodes: 
                       f" in {time.perf_counter() - started:.0f} s", flush=True)
     runs = []
     for algorithm in algorithms:
-        for delay in (delays if algorithm == "rthcp" else [0]):
+        for delay in _delays(algorithm, delays):
             for seed in seeds:
                 run_dir = _run_dir(out, algorithm, delay, seed)
                 summary_path = run_dir / "summary.json"
@@ -186,7 +191,7 @@ def main(argv=None) -> int:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--seeds", type=int, nargs="+", default=[0, 1, 2])
     parser.add_argument("--delays", type=int, nargs="+", default=[0, 2],
-                        help="RT-HCP d values; 0 = calibrated H_e,min (TD3 always calibrates)")
+                        help="RT-HCP d values; 0 = calibrated H_e,min (TD3 always d = 1)")
     parser.add_argument("--algorithms", nargs="+", default=["rthcp", "td3"])
     parser.add_argument("--steps", type=int, default=20000)
     parser.add_argument("--jobs", type=int, default=2)
