@@ -105,3 +105,4 @@ schedule:
   eval_episodes: 5
   final_eval_episodes: 10
   checkpoint_every: 5000
+  stop_return: 0.0

@@ -47,10 +47,11 @@ def test_missing_and_malformed_files_are_named(tmp_path):
         load_config(bad)
 
 
-def test_shipped_training_config_loads():
-    config = load_config(CONFIG_DIR / "train.yaml")
-    assert isinstance(config, RunConfig)
-    assert config.task == TaskConfig()
+def test_shipped_training_config_lists_every_default():
+    """config/train.yaml is the defaults written out: a new field must appear there too."""
+    import yaml
+    assert load_config(CONFIG_DIR / "train.yaml") == RunConfig()
+    assert yaml.safe_load((CONFIG_DIR / "train.yaml").read_text()) == to_dict(RunConfig())
 
 
 def test_ints_are_accepted_for_floats():
