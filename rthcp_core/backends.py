@@ -2,7 +2,7 @@
 
 ``Backend`` is the narrow hardware interface (read a state, write a voltage); ``SafeBackend``
 puts any backend behind the one ``SafetyLayer``, which is what the bridge node ticks.
-``SerialBackend`` speaks docs/protocol.md to the firmware: handshake, Config push,
+``SerialBackend`` speaks the protocol of the README to the firmware: handshake, Config push,
 streaming States mapped to angles and filtered velocities, sequence-gap accounting, and
 reconnection with backoff when the port vanishes. Every way out of it commands 0 V first.
 """
@@ -247,7 +247,7 @@ def _zero_all_at_exit() -> None:
 
 
 class SerialBackend:
-    """The real pendulum's microcontroller on a serial port (docs/protocol.md).
+    """The real pendulum's microcontroller on a serial port (README, "Serial protocol").
 
     Phases: "closed" -> "hello" -> "config" -> "streaming"; an I/O error, or no valid frame
     for ``stall_timeout_s``, moves to "disconnected", from where ``read`` retries with

@@ -289,7 +289,7 @@ class SafetyConfig:
 
 @dataclass
 class SerialConfig:
-    """The serial link to the pendulum's microcontroller (docs/protocol.md)."""
+    """The serial link to the pendulum's microcontroller (README, "Serial protocol")."""
 
     port: str = "/dev/ttyACM0"
     baud: int = 115200                       # ignored by USB CDC; 1 kHz needs >= 460800

@@ -1,4 +1,4 @@
-"""The host <-> firmware wire protocol (docs/protocol.md is its specification).
+"""The host <-> firmware wire protocol (the README section "Serial protocol" is its specification).
 
 Pure: bytes in, messages out, no I/O. A frame is
 
