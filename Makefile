@@ -4,7 +4,7 @@ VENV := .venv
 PY := $(VENV)/bin/python
 STAMP := $(VENV)/.installed
 
-.PHONY: venv demo test bench bench-learning clean
+.PHONY: venv demo demo-graph test bench bench-learning clean
 
 venv: $(STAMP)
 
@@ -18,6 +18,9 @@ $(STAMP): requirements.txt
 
 demo: venv
 	$(PY) -m rthcp_core.cli demo --output runs/demo
+
+demo-graph: venv
+	$(PY) -m rthcp_ros.demo_graph --output runs/demo_graph
 
 test: venv
 	$(PY) -m pytest -q test --ignore=test/benchmarks
