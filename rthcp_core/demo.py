@@ -18,9 +18,11 @@ DEFAULT_CONFIG = Path(__file__).resolve().parent.parent / "config" / "train.yaml
 def run_demo(output: Path, quick: bool = False) -> int:
     from rthcp_core.trainer import evaluate, train
     config = load_config(DEFAULT_CONFIG) if DEFAULT_CONFIG.exists() else RunConfig()
-    if quick:
-        config = dataclasses.replace(config, schedule=dataclasses.replace(
-            config.schedule, total_steps=2000, eval_every=1000, eval_episodes=1))
+    # RT-HCP passes return 300 at about 5k steps on the twin (BENCHMARKS.md): 7.5k steps
+    # show the whole curve in a demo's time; `rthcp train` runs the full 20k budget.
+    steps, every, episodes = (2000, 1000, 1) if quick else (7500, 2500, 5)
+    config = dataclasses.replace(config, schedule=dataclasses.replace(
+        config.schedule, total_steps=steps, eval_every=every, eval_episodes=episodes))
     print(f"rthcp demo: training {config.algorithm.upper()} for "
           f"{config.schedule.total_steps} steps on the twin (seed {config.seed}) -> {output}")
     summary = train(config, output, progress=True, resume=False)

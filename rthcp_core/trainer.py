@@ -131,7 +131,7 @@ def train(config: RunConfig, output_dir: str | Path, progress: bool = True,
     runner = make_runner(config, agent, env, config.seed + 10)
     next_eval = (rows[-1]["step"] + sched.eval_every) if rows else 0
     next_ckpt = (step // sched.checkpoint_every + 1) * sched.checkpoint_every
-    t0 = time.perf_counter()
+    t0, cpu0 = time.perf_counter(), time.process_time()
     train_return = math.nan
     bar = _progress(progress, sched.total_steps, step)
     counter = {"step": step}
@@ -182,6 +182,7 @@ def train(config: RunConfig, output_dir: str | Path, progress: bool = True,
                    config.task.success_return)
     summary = {"algorithm": config.algorithm, "seed": config.seed, "steps": step,
                "episodes": episode, "wall_s": round(wall_s, 1),
+               "cpu_s": round(time.process_time() - cpu0, 1),
                "delay_steps": agent.delay_steps,
                "plan_p99_ms": (float(np.percentile(agent.plan_times_s, 99)) * 1e3
                                if agent.plan_times_s else None),
