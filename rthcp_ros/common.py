@@ -26,6 +26,8 @@ from rclpy.signals import SignalHandlerOptions
 from rclpy.qos import DurabilityPolicy, HistoryPolicy, QoSProfile, ReliabilityPolicy
 
 from rthcp_core.config import ConfigError, RunConfig, from_dict, load_config
+from rthcp_core.ros_logic import joint_state_sample, stamp_to_ns
+from rthcp_core.validation import InvalidInput
 from rthcp_core.ros_logic import describe_fields, diagnostic_values, flatten, merge, \
     require_known, unflatten
 
@@ -172,6 +174,20 @@ def set_realtime(node: Node, priority: int) -> bool:
                                   "running at normal priority")
         return False
     return True
+
+
+def checked_joint_state(node: Node, msg):
+    """The JointState as a checked ``JointSample``, or None: refused and logged, field named.
+
+    No action is ever computed from a refused message.
+    """
+    stamp = msg.header.stamp
+    try:
+        return joint_state_sample(stamp_to_ns(stamp.sec, stamp.nanosec), msg.name,
+                                  msg.position, msg.velocity, msg.effort)
+    except InvalidInput as err:
+        node.get_logger().warning(f"refused joint state: {err}", throttle_duration_sec=1.0)
+        return None
 
 
 def now_ns(node: Node) -> int:

@@ -20,7 +20,7 @@ from trajectory_msgs.msg import JointTrajectory
 
 from rthcp_core.bag import EpisodeEvent
 from rthcp_core.config import ConfigError
-from rthcp_core.ros_logic import ExecutorLogic, ExecutorParams, Rolling, joint_state_sample, \
+from rthcp_core.ros_logic import ExecutorLogic, ExecutorParams, Rolling, \
     stamp_to_ns
 from rthcp_core.validation import InvalidInput
 from rthcp_ros import common
@@ -61,13 +61,9 @@ class ExecutorNode(Node):
     # ---------------------------------------------------------------- callbacks
 
     def on_joint_state(self, msg: JointState) -> None:
-        stamp = msg.header.stamp
-        try:
-            sample = joint_state_sample(stamp_to_ns(stamp.sec, stamp.nanosec), msg.name,
-                                        msg.position, msg.velocity, msg.effort)
-        except InvalidInput as err:
+        sample = common.checked_joint_state(self, msg)
+        if sample is None:
             self.refused_states += 1
-            self.get_logger().warning(f"refused joint state: {err}", throttle_duration_sec=1.0)
             return
         voltage_v, _ = self.logic.on_state(sample.stamp_ns)
         self._msg.data = [voltage_v]

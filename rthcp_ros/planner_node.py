@@ -40,8 +40,8 @@ from rthcp_core.config import ConfigError
 from rthcp_core.controllers import RTHCPController, TD3Controller
 from rthcp_core.model import make_model
 from rthcp_core.planner import HybridPlanner
-from rthcp_core.ros_logic import DecisionSchedule, PlannerParams, Rolling, joint_state_sample, \
-    networks_from_payload, ns_to_stamp, plan_points, stamp_to_ns
+from rthcp_core.ros_logic import DecisionSchedule, PlannerParams, Rolling, \
+    networks_from_payload, ns_to_stamp, plan_points
 from rthcp_core.td3 import TD3Agent
 from rthcp_core.validation import InvalidInput
 from rthcp_ros import common
@@ -173,13 +173,9 @@ class PlannerNode(Node):
     # ---------------------------------------------------------------- callbacks
 
     def on_joint_state(self, msg: JointState) -> None:
-        stamp = msg.header.stamp
-        try:
-            sample = joint_state_sample(stamp_to_ns(stamp.sec, stamp.nanosec), msg.name,
-                                        msg.position, msg.velocity, msg.effort)
-        except InvalidInput as err:
+        sample = common.checked_joint_state(self, msg)
+        if sample is None:
             self.refused_states += 1
-            self.get_logger().warning(f"refused joint state: {err}", throttle_duration_sec=1.0)
             return
         with self._cond:
             if self.schedule.on_state(self.active):   # hand over; the worker plans
