@@ -31,6 +31,9 @@ class RTHCPController:
         self.rng = rng
         self.last_result = None
 
+    def reset(self) -> None:
+        self.planner.reset()
+
     def decide(self, state, pending, explore: bool) -> np.ndarray:
         self.last_result = self.planner.plan(np.asarray(state, dtype=float),
                                              np.asarray(pending, dtype=float))
@@ -46,6 +49,9 @@ class TD3Controller:
         self.agent = agent
         self.noise_std = noise_std
         self.rng = rng
+
+    def reset(self) -> None:
+        pass                          # pi(s) has no per-episode state
 
     def decide(self, state, pending, explore: bool) -> np.ndarray:
         state = np.asarray(state, dtype=float)

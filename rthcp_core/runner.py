@@ -30,6 +30,9 @@ class Controller(Protocol):
     def decide(self, state: np.ndarray, pending: list[float], explore: bool) -> np.ndarray:
         ...
 
+    def reset(self) -> None:
+        """A new episode: forget per-episode state (the planner's warm start)."""
+
 
 @dataclass
 class EpisodeResult:
@@ -73,6 +76,7 @@ class DelayMDPRunner:
         """One episode; ``on_transition(s, a, r, s', terminated)`` sees every real tick."""
         d = self.delay_steps
         obs, _ = self.env.reset(seed=seed)
+        self.controller.reset()
         buffer = ActionBuffer(fallback_action=self.fallback_action)
         buffer.submit(HOLD_PLAN_ID, 0, [self.fallback_action] * d, current_tick=0)
         states, actions, rewards = [np.asarray(obs, dtype=float)], [], []

@@ -16,6 +16,9 @@ class CodedController:
     def __init__(self):
         self.decisions = []        # (state, pending)
 
+    def reset(self):
+        self.resets = getattr(self, "resets", 0) + 1
+
     def decide(self, state, pending, explore):
         n = len(self.decisions)
         self.decisions.append((np.array(state), list(pending)))
@@ -85,6 +88,11 @@ def test_empirical_inference_time_draws_measured_values():
     assert {draw() for _ in range(50)} == {0.01, 0.02}
     with pytest.raises(ValueError, match="empty"):
         empirical_inference_time([], rng)
+
+
+def test_each_episode_resets_the_controller():
+    controller, _ = _run(1)
+    assert controller.resets == 1
 
 
 def test_delay_below_one_refused():
