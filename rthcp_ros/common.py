@@ -25,6 +25,7 @@ from rclpy.node import Node
 from rclpy.signals import SignalHandlerOptions
 from rclpy.qos import DurabilityPolicy, HistoryPolicy, QoSProfile, ReliabilityPolicy
 
+from rthcp_core.bag import EpisodeEvent
 from rthcp_core.config import ConfigError, RunConfig, from_dict, load_config
 from rthcp_core.ros_logic import joint_state_sample, stamp_to_ns
 from rthcp_core.validation import InvalidInput
@@ -187,6 +188,15 @@ def checked_joint_state(node: Node, msg):
                                   msg.position, msg.velocity, msg.effort)
     except InvalidInput as err:
         node.get_logger().warning(f"refused joint state: {err}", throttle_duration_sec=1.0)
+        return None
+
+
+def checked_episode_event(node: Node, msg) -> EpisodeEvent | None:
+    """The /rthcp/episode record, or None: a malformed one is logged and ignored."""
+    try:
+        return EpisodeEvent.from_json(msg.data)
+    except InvalidInput as err:
+        node.get_logger().warning(f"ignored episode record: {err}")
         return None
 
 

@@ -18,7 +18,6 @@ from sensor_msgs.msg import JointState
 from std_msgs.msg import Float64MultiArray, String
 from trajectory_msgs.msg import JointTrajectory
 
-from rthcp_core.bag import EpisodeEvent
 from rthcp_core.config import ConfigError
 from rthcp_core.ros_logic import ExecutorLogic, ExecutorParams, Rolling, \
     stamp_to_ns
@@ -86,10 +85,8 @@ class ExecutorNode(Node):
         self.plan_latency_ms.add((received_ns - stamp_ns) * 1e-6)
 
     def on_episode(self, msg: String) -> None:
-        try:
-            event = EpisodeEvent.from_json(msg.data)
-        except InvalidInput as err:
-            self.get_logger().warning(f"ignored episode record: {err}")
+        event = common.checked_episode_event(self, msg)
+        if event is None:
             return
         self.logic.in_episode = event.event == "start"
 

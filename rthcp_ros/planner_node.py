@@ -34,7 +34,6 @@ from std_msgs.msg import String
 from trajectory_msgs.msg import JointTrajectory, JointTrajectoryPoint
 
 from rthcp_core.action_buffer import ActionBuffer
-from rthcp_core.bag import EpisodeEvent
 from rthcp_core.checkpoint import CheckpointError, load_checkpoint
 from rthcp_core.config import ConfigError
 from rthcp_core.controllers import RTHCPController, TD3Controller
@@ -186,10 +185,8 @@ class PlannerNode(Node):
             self.train_ticks += 1
 
     def on_episode(self, msg: String) -> None:
-        try:
-            event = EpisodeEvent.from_json(msg.data)
-        except InvalidInput as err:
-            self.get_logger().warning(f"ignored episode record: {err}")
+        event = common.checked_episode_event(self, msg)
+        if event is None:
             return
         if event.event == "start":
             self.explore = not event.evaluation
