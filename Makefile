@@ -4,7 +4,7 @@ VENV := .venv
 PY := $(VENV)/bin/python
 STAMP := $(VENV)/.installed
 
-.PHONY: venv demo demo-graph test bench bench-learning clean
+.PHONY: venv demo demo-headless test bench bench-learning clean
 
 venv: $(STAMP)
 
@@ -16,11 +16,14 @@ $(STAMP): requirements.txt
 	$(PY) -m pip install --quiet --no-deps --no-build-isolation -e .
 	touch $(STAMP)
 
+# The main job: the live ROS 2 graph (bridge on the twin, planner, executor, learner,
+# recorder as separate processes) learning the swing-up in real time for 15 minutes.
 demo: venv
-	$(PY) -m rthcp_core.cli demo --output runs/demo
+	$(PY) -m rthcp_ros.demo_graph --output runs/demo --minutes 15
 
-demo-graph: venv
-	$(PY) -m rthcp_ros.demo_graph --output runs/demo_graph
+# The same learning headless, in virtual time (rthcp train + evaluate, 7.5k steps).
+demo-headless: venv
+	$(PY) -m rthcp_core.cli demo --output runs/demo_headless
 
 test: venv
 	$(PY) -m pytest -q test --ignore=test/benchmarks

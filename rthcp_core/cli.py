@@ -136,7 +136,7 @@ def build_parser() -> argparse.ArgumentParser:
     b.add_argument("--dtype", choices=["float32", "bfloat16"])
     b.set_defaults(func=cmd_bench_plan)
 
-    p = sub.add_parser("demo", help="train, evaluate and plot on the twin (make demo)")
+    p = sub.add_parser("demo", help="train, evaluate and plot on the twin (make demo-headless)")
     p.add_argument("--output", default="runs/demo")
     p.add_argument("--quick", action="store_true", help="a short smoke run")
     p.set_defaults(func=cmd_demo)

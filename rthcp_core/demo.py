@@ -1,4 +1,4 @@
-"""`make demo`: RT-HCP learns the swing-up on the simulated twin, then is evaluated.
+"""`make demo-headless`: RT-HCP learns the swing-up on the simulated twin, then is evaluated.
 
 Uses config/train.yaml (all unmodeled effects of the twin on). Leaves in the output
 directory the learning curve, the evaluation trajectory, eval.csv, checkpoints and a

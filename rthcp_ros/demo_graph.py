@@ -1,4 +1,4 @@
-"""`make demo-graph`: the whole live graph on the twin, one process per node, learning.
+"""`make demo`: the whole live graph on the twin, one process per node, learning.
 
     python -m rthcp_ros.demo_graph [--output DIR] [--minutes M] [--domain-id N]
 
@@ -489,7 +489,7 @@ def run_demo(output: Path, minutes: float, domain_id: int) -> int:
     os.environ.setdefault("ROS_AUTOMATIC_DISCOVERY_RANGE", "LOCALHOST")
     env = dict(os.environ, ROS_DOMAIN_ID=str(domain_id), PYTHONUNBUFFERED="1")
     progress = _Progress()
-    progress.say(f"rthcp demo-graph: bridge (twin), executor, planner, recorder, learner in "
+    progress.say(f"rthcp demo: bridge (twin), executor, planner, recorder, learner in "
                  f"ROS_DOMAIN_ID={domain_id} for {minutes:g} min -> {output}")
     if planner_checkpoint is not None:
         progress.say(f"resuming: learner from {checkpoints}, planner from "

@@ -1,4 +1,4 @@
-"""`make demo-graph`: the pure parts (diagnostics parsing, progress line, summary) and the
+"""`make demo` (the live graph): the pure parts (diagnostics parsing, progress line, summary) and the
 whole demo as real processes for about 25 s of control."""
 from __future__ import annotations
 
