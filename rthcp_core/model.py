@@ -321,3 +321,20 @@ def multistep_error(model: DynamicsModel, true_states, actions,
     if error.dim() == 3:                                      # (M, T, C) -> (T, M*C)
         error = error.transpose(0, 1).reshape(error.shape[1], -1)
     return error.square().mean(dim=-1).sqrt().numpy()
+
+
+def episode_windows(states, actions, next_states, episode_id, horizon: int, every: int):
+    """Held-out (true_states [M, T+1, 4], actions [M, T]) windows for ``multistep_error``.
+
+    A window starts every ``every`` rows and never crosses an episode boundary, so each one
+    is a real trajectory of ``horizon`` steps from a recorded start state (the paper's Fig. 7).
+    """
+    states, actions, next_states = (np.asarray(x) for x in (states, actions, next_states))
+    episode_id = np.asarray(episode_id)
+    starts = [i for i in range(0, len(states) - horizon, every)
+              if (episode_id[i:i + horizon] == episode_id[i]).all()]
+    if not starts:
+        raise InvalidInput(f"no {horizon}-step window inside one episode in {len(states)} rows")
+    truth = np.stack([np.concatenate([states[i:i + 1], next_states[i:i + horizon]])
+                      for i in starts])
+    return truth, np.stack([actions[i:i + horizon] for i in starts])

@@ -4,8 +4,8 @@ import pytest
 import torch
 
 from rthcp_core.config import FurutaParams, ModelConfig, TaskConfig, TwinConfig
-from rthcp_core.model import (HybridModel, MLPModel, fit_model, fit_normalisers, make_model,
-                              multistep_error, predict_trajectory)
+from rthcp_core.model import (HybridModel, MLPModel, episode_windows, fit_model,
+                              fit_normalisers, make_model, multistep_error, predict_trajectory)
 from rthcp_core.physics import prior_step
 from rthcp_core.twin import FurutaTwinEnv
 from rthcp_core.validation import InvalidInput
@@ -59,13 +59,7 @@ def _twin_data(n: int, seed: int):
 
 
 def _windows(data, horizon: int, every: int):
-    """Held-out (true_states (M, T+1, 4), actions (M, T)) windows inside single episodes."""
-    states, actions, next_states, episode = data
-    starts = [i for i in range(0, len(states) - horizon, every)
-              if (episode[i:i + horizon] == episode[i]).all()]
-    truth = np.stack([np.concatenate([states[i:i + 1], next_states[i:i + horizon]])
-                      for i in starts])
-    return truth, np.stack([actions[i:i + horizon] for i in starts])
+    return episode_windows(*data, horizon=horizon, every=every)
 
 
 # --------------------------------------------------------------------------- step

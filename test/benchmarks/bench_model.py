@@ -10,7 +10,7 @@ import numpy as np
 import torch
 
 from rthcp_core.config import FurutaParams, ModelConfig, TaskConfig, TwinConfig
-from rthcp_core.model import fit_model, make_model, multistep_error
+from rthcp_core.model import episode_windows, fit_model, make_model, multistep_error
 from rthcp_core.physics import mechanical_energy
 from rthcp_core.twin import FurutaTwinEnv
 
@@ -48,12 +48,7 @@ def _twin_data(n: int, seed: int, swing_up: bool = False):
 
 
 def _windows(data, horizon: int, every: int):
-    states, actions, next_states, episode = data
-    starts = [i for i in range(0, len(states) - horizon, every)
-              if (episode[i:i + horizon] == episode[i]).all()]
-    truth = np.stack([np.concatenate([states[i:i + 1], next_states[i:i + horizon]])
-                      for i in starts])
-    return truth, np.stack([actions[i:i + horizon] for i in starts])
+    return episode_windows(*data, horizon=horizon, every=every)
 
 
 def _step_us(kind: str, batch: int = 500, calls: int = 1000) -> float:
