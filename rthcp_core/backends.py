@@ -233,8 +233,9 @@ except ImportError:  # pragma: no cover
     _serial = None
 
 #: every counter SerialBackend.diagnostics() reports (0 until it happens)
-COUNTERS = ("states", "commands", "writes_dropped", "seq_gaps", "missed_ticks", "seq_resets",
-            "watchdog_states", "outages", "reconnect_attempts", "reconnects",
+COUNTERS = ("states", "commands", "writes_dropped", "seq_gaps", "missed_ticks",
+            "outage_missed_ticks", "seq_resets", "duplicate_states", "watchdog_states",
+            "outages", "stalls", "stall_recoveries", "reconnect_attempts", "reconnects",
             "device_restarts", "states_before_handshake", "unexpected_messages")
 _RETRANSMIT_S = 0.1       # resend an unanswered Hello/Config this often during a handshake
 _LIVE: "weakref.WeakSet[SerialBackend]" = weakref.WeakSet()
@@ -249,11 +250,21 @@ def _zero_all_at_exit() -> None:
 class SerialBackend:
     """The real pendulum's microcontroller on a serial port (README, "Serial protocol").
 
-    Phases: "closed" -> "hello" -> "config" -> "streaming"; an I/O error, or no valid frame
-    for ``stall_timeout_s``, moves to "disconnected", from where ``read`` retries with
-    exponential backoff (the outage is counted and its last error kept for diagnostics).
+    Phases: "closed" -> "hello" -> "config" -> "streaming". An I/O error (the port vanished)
+    moves to "disconnected", from where ``read`` reopens the port with exponential backoff.
+    No frame for ``stall_timeout_s`` although nothing is waiting to be read moves to
+    "stalled": an outage, but the port stays open, because on a loaded host a silent
+    stretch is far more often a process that was not scheduled than a device that died,
+    and reopening would discard the frames that are about to arrive. Only silence for
+    ``stall_reopen_s`` reopens the port. Either way the outage is counted and its cause kept.
     A firmware of another protocol version or one refusing the Config raises DeviceError:
     those need a person, not a retry.
+
+    Missed ticks are device ticks never delivered: in-stream sequence gaps, and across an
+    outage the sequence jump from the last State before it to the first one after it. A
+    device that restarted meanwhile (Hello while streaming, States without CONFIGURED, or
+    sequence or device time going back) numbers its ticks from 0 at boot, so its ``seq``
+    is the count of its ticks that were missed.
     """
 
     def __init__(self, config: SerialConfig | None = None, max_voltage_v: float = 4.0,
@@ -277,14 +288,16 @@ class SerialBackend:
         self.firmware: proto.Hello | None = None
         self._command_seq = 0
         self._fresh = True                    # next State starts a new stream
-        self._last_seq: int | None = None
-        self._last_device_s = 0.0
+        self._restarted = False               # ... of a device that restarted meanwhile
+        self._last_seq: int | None = None     # kept across outages for missed_ticks
+        self._last_device_us = 0
         self._last_rx = 0.0
         self._phase_deadline = 0.0
         self._last_sent = 0.0
         self._next_attempt = 0.0
         self._backoff_s = c.reconnect_backoff_s
         self._outage_started: float | None = None
+        self._reopened = False                # the port was reopened during this outage
         self.counters: Counter[str] = Counter()
         self.faults: Counter[str] = Counter()
         self.last_fault: proto.Fault | None = None
@@ -380,8 +393,8 @@ class SerialBackend:
         except InvalidInput:
             self._zero_quietly()
             raise
-        if self.phase != "streaming":
-            self.counters["writes_dropped"] += 1
+        if self.phase != "streaming" and not (mv == 0 and self.phase == "stalled"):
+            self.counters["writes_dropped"] += 1   # the firmware watchdog holds 0 V
             return
         try:
             self._send(proto.Command(self._next_command_seq(), mv))
@@ -452,6 +465,7 @@ class SerialBackend:
                              write_timeout=c.write_timeout_s)
         self._port.reset_input_buffer()
         self._parser.reset()
+        self._reopened = self._outage_started is not None
         self.phase = "hello"
         self._phase_deadline = now + c.handshake_timeout_s
         self._last_rx = now
@@ -470,9 +484,9 @@ class SerialBackend:
             self.counters["outages"] += 1
         self._release()
         self.phase = "disconnected"
+        self._fresh = True
         self._next_attempt = now + self._backoff_s
         self._backoff_s = min(2.0 * self._backoff_s, self.config.reconnect_backoff_max_s)
-        self._fresh = True
 
     def _end_outage(self, now: float) -> None:
         if self._outage_started is not None:
@@ -506,30 +520,48 @@ class SerialBackend:
                     return
                 self._last_sent = now
             wait_s = min(wait_s, _RETRANSMIT_S, max(0.0, self._phase_deadline - now))
-        elif now - self._last_rx > c.stall_timeout_s:
-            self._outage(f"no valid frame for {c.stall_timeout_s} s (device stalled)", now)
-            return
         port = self._port     # write() in another thread may drop it on an I/O error
         if port is None:
             return
+        if self.phase in ("streaming", "stalled"):
+            # wake up in time to notice silence, but judge it only after a read found nothing
+            limit_s = c.stall_timeout_s if self.phase == "streaming" else c.stall_reopen_s
+            wait_s = min(wait_s, max(0.0, self._last_rx + limit_s - now))
         try:
             ready, _, _ = select.select([port.fileno()], [], [], max(0.0, wait_s))
-            if not ready:
-                return
-            data = port.read(4096)
+            data = port.read(4096) if ready else b""
         except _SERIAL_ERRORS as exc:
             self._outage(exc, time.monotonic())
             return
         rx_s = time.monotonic()
-        before = self._parser.stats.frames
-        for msg in self._parser.feed(data):
-            self._handle(msg, rx_s)
-        if self._parser.stats.frames > before:
-            self._last_rx = rx_s
+        if data:
+            before = self._parser.stats.frames
+            for msg in self._parser.feed(data):
+                self._handle(msg, rx_s)
+            if self._parser.stats.frames > before:
+                self._last_rx = rx_s
+                return
+        if self.phase == "streaming" and rx_s - self._last_rx > c.stall_timeout_s:
+            self._stall(rx_s)
+        elif self.phase == "stalled" and rx_s - self._last_rx > c.stall_reopen_s:
+            self._outage(f"no valid frame for {c.stall_reopen_s} s (device stalled); "
+                         "reopening the port", rx_s)
+
+    def _stall(self, now: float) -> None:
+        """Silence with nothing pending: an outage, but the port stays open (class doc)."""
+        with self._io_lock:
+            self.counters["stalls"] += 1
+            self.last_error = f"no valid frame for {self.config.stall_timeout_s} s (device stalled)"
+            if self._outage_started is None:
+                self._outage_started = now
+                self.outage_cause = self.last_error
+                self.counters["outages"] += 1
+            self.phase = "stalled"
+            self._fresh = True
 
     def _handle(self, msg: proto.Message, rx_s: float) -> None:
         if isinstance(msg, proto.State):
-            if self.phase == "streaming":
+            if self.phase in ("streaming", "stalled"):
                 self._on_state(msg, rx_s)
             else:
                 self.counters["states_before_handshake"] += 1
@@ -550,9 +582,8 @@ class SerialBackend:
                 f"{'.'.join(map(str, hello.firmware_version))} speaks protocol version "
                 f"{hello.protocol_version}, this host speaks {proto.PROTOCOL_VERSION}; "
                 "flash the matching firmware or install the matching rthcp")
-        if self.phase == "streaming":   # the device restarted: configure it again
-            self.counters["device_restarts"] += 1
-            self._fresh = True
+        if self.phase in ("streaming", "stalled"):   # the device restarted: configure it again
+            self._device_restarted()
         self.phase = "config"
         self._phase_deadline = now + self.config.handshake_timeout_s
         self._send(self.requested_config)
@@ -568,7 +599,8 @@ class SerialBackend:
         self._backoff_s = self.config.reconnect_backoff_s
         self._last_rx = now
         if self._outage_started is not None:
-            self.counters["reconnects"] += 1
+            self.counters["reconnects" if self._reopened else "stall_recoveries"] += 1
+        self._reopened = False
         self._end_outage(now)
 
     def _on_fault(self, fault: proto.Fault) -> None:
@@ -581,35 +613,72 @@ class SerialBackend:
             raise ProtocolVersionError(f"{self.config.port!r}: firmware reports a protocol "
                                        f"version mismatch: {fault.detail}")
 
-    def _on_state(self, state: proto.State, rx_s: float) -> None:
-        self.counters["states"] += 1
-        device_s = state.device_time_us * 1e-6
-        angles = np.array([self._encoders[0].to_radians(state.rotor_counts),
-                           self._encoders[1].to_radians(state.pendulum_counts)])
+    def _device_restarted(self) -> None:
+        self.counters["device_restarts"] += 1
+        self._fresh = True
+        self._restarted = True
+
+    def _classify(self, state: proto.State) -> tuple[int, bool] | None:
+        """(ticks lost since the previous delivered State, whether a new device session
+        began), or None for a duplicate. The session continues when seq and device time both
+        moved forward and the device did not announce a restart; a new one counts from 0."""
         last = self._last_seq
-        if self._fresh or last is None:
-            self._fresh = False
-            self._clock.reset()
+        if last is None:                          # the first State ever: nothing before it
+            return 0, True
+        gap = (state.seq - last) & 0xFFFFFFFF
+        if gap == 0 and state.device_time_us == self._last_device_us and not self._restarted:
+            return None
+        if not self._restarted and 0 < gap <= 0x7FFFFFFF and \
+                state.device_time_us > self._last_device_us:
+            return gap - 1, False
+        return state.seq, True
+
+    def _on_state(self, state: proto.State, rx_s: float) -> None:
+        if not state.flags & proto.StatusFlag.CONFIGURED:
+            # the device lost its Config (it restarted without our noticing): configure again
+            self._device_restarted()
+            self.counters["states_before_handshake"] += 1
+            self.phase = "hello"
+            self._phase_deadline = rx_s + self.config.handshake_timeout_s
+            self._send(proto.Hello(proto.PROTOCOL_VERSION, HOST_NAME, HOST_VERSION))
+            self._last_sent = rx_s
+            return
+        verdict = self._classify(state)
+        if verdict is None:
+            self.counters["duplicate_states"] += 1
+            return
+        lost, new_session = verdict
+        counters = self.counters
+        counters["states"] += 1
+        if self._last_seq is not None:
+            if new_session:
+                counters["seq_resets"] += 1
+            if self._fresh:                       # across an outage or a restart
+                counters["outage_missed_ticks"] += lost
+            elif lost:
+                counters["seq_gaps"] += 1
+            counters["missed_ticks"] += lost
+        if self.phase == "stalled":               # the device spoke again: outage over
+            self.phase = "streaming"
+            counters["stall_recoveries"] += 1
+            self._end_outage(rx_s)
+        device_s = state.device_time_us * 1e-6
+        encoders = self._encoders
+        angles = np.array((encoders[0].to_radians(state.rotor_counts),
+                           encoders[1].to_radians(state.pendulum_counts)))
+        if new_session:
+            self._clock.reset()                   # a new device clock
+        if new_session or self._fresh:
+            self._fresh = self._restarted = False
             self._filter.reset(angles)
             velocities = np.zeros(2)
         else:
-            gap = (state.seq - last) & 0xFFFFFFFF
-            if gap == 0 or gap > 0x7FFFFFFF:   # repeated or went backwards: a new stream
-                self.counters["seq_resets"] += 1
-                self._clock.reset()
-                self._filter.reset(angles)
-                velocities = np.zeros(2)
-            else:
-                if gap > 1:
-                    self.counters["seq_gaps"] += 1
-                    self.counters["missed_ticks"] += gap - 1
-                elapsed = device_s - self._last_device_s
-                velocities = self._filter.update(
-                    angles, elapsed if gap > 1 and elapsed > 0 else None)
+            elapsed_s = (state.device_time_us - self._last_device_us) * 1e-6
+            velocities = self._filter.update(angles, elapsed_s if lost else None)
         self._last_seq = state.seq
-        self._last_device_s = device_s
+        self._last_device_us = state.device_time_us
         if state.flags & proto.StatusFlag.WATCHDOG:
-            self.counters["watchdog_states"] += 1
+            counters["watchdog_states"] += 1
         self._queue.append(Sample(state.seq, device_s, rx_s, self._clock.map(device_s, rx_s),
                                   angles, velocities,
                                   proto.mv_to_volts(state.applied_voltage_mv), state.flags))

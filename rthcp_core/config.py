@@ -200,10 +200,12 @@ class PlannerConfig:
     dtype: str = "float32"           # "float32" | "bfloat16" (autocast for the networks)
     threads: int = 1                 # torch intra-op threads while planning
     torch_compile: bool = False      # torch.compile the plan when built (optional; needs g++)
+    pack_weights: bool = True        # plan on oneDNN-prepacked copies of the 400x300 layers
 
     def __post_init__(self) -> None:
-        _require(isinstance(self.torch_compile, bool), "PlannerConfig.torch_compile",
-                 self.torch_compile, "must be true or false")
+        for name in ("torch_compile", "pack_weights", "warm_start"):
+            _require(isinstance(getattr(self, name), bool), f"PlannerConfig.{name}",
+                     getattr(self, name), "must be true or false")
         _positive(self, "population", "iterations", "horizon", "elites", "temperature",
                   "init_std", "threads")
         _non_negative(self, "policy_samples", "min_std", "policy_noise_std")
@@ -296,6 +298,7 @@ class SerialConfig:
     write_timeout_s: float = 0.05            # a blocked write counts as the port failing
     handshake_timeout_s: float = 1.0         # Hello and Config must be answered within this
     stall_timeout_s: float = 0.5             # no valid frame for this long is an outage
+    stall_reopen_s: float = 2.0              # silent this long (no I/O error): reopen the port
     reconnect_backoff_s: float = 0.05        # first retry after an outage, doubled per failure
     reconnect_backoff_max_s: float = 1.0
     counts_per_rev: int = 2048               # both encoders
@@ -309,12 +312,14 @@ class SerialConfig:
         _require(isinstance(self.port, str) and self.port != "", "SerialConfig.port",
                  self.port, "must be a non-empty device path")
         _positive(self, "baud", "write_timeout_s", "handshake_timeout_s", "stall_timeout_s",
-                  "reconnect_backoff_s", "reconnect_backoff_max_s", "counts_per_rev",
-                  "watchdog_ms", "period_s")
+                  "stall_reopen_s", "reconnect_backoff_s", "reconnect_backoff_max_s",
+                  "counts_per_rev", "watchdog_ms", "period_s")
         _non_negative(self, "velocity_cutoff_rad_s")
         for name in ("rotor_sign", "pendulum_sign"):
             _require(getattr(self, name) in (1, -1), f"SerialConfig.{name}",
                      getattr(self, name), "must be 1 or -1")
+        _require(self.stall_reopen_s >= self.stall_timeout_s, "SerialConfig.stall_reopen_s",
+                 self.stall_reopen_s, f"must be >= stall_timeout_s ({self.stall_timeout_s})")
         _require(self.counts_per_rev < 2 ** 32, "SerialConfig.counts_per_rev",
                  self.counts_per_rev, "must fit in 32 bits")
         _require(10 <= self.watchdog_ms <= 10000, "SerialConfig.watchdog_ms",

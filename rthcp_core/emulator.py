@@ -135,9 +135,17 @@ class FirmwareEmulator:
     def __exit__(self, *exc) -> None:
         self.stop()
 
-    def disconnect(self, duration_s: float) -> None:
-        """Vanish like an unplugged USB device; reappear (new pty) after ``duration_s``."""
-        self._requests.append(lambda now: self._unplug(now, duration_s))
+    def disconnect(self, duration_s: float, reboot: bool = False) -> None:
+        """Vanish like an unplugged USB device; reappear (new pty) after ``duration_s``.
+
+        ``reboot``: come back as a board powered by the USB cable does, restarted (tick
+        numbers and clock from 0, no Config); otherwise it kept running on its own supply.
+        """
+        self._requests.append(lambda now: self._unplug(now, duration_s, reboot))
+
+    def reboot(self) -> None:
+        """Restart the firmware with the port kept open (a reset behind a USB-serial chip)."""
+        self._requests.append(self._reboot)
 
     def stall(self, duration_s: float) -> None:
         """Stop responding (no frames out, input discarded) for ``duration_s``."""
@@ -163,7 +171,12 @@ class FirmwareEmulator:
     # ---------------------------------------------------------------- the loop
 
     def run(self, stop_event: threading.Event | None = None) -> None:
-        """The firmware main loop (blocking) until ``stop_event`` (or ``stop()``) is set."""
+        """The firmware main loop (blocking) until ``stop_event`` (or ``stop()``) is set.
+
+        The physics step of a tick runs half a period after its State was sent: a real
+        firmware's pendulum moves on its own, and here the step would otherwise take the
+        CPU at the moment the host needs it to receive that State.
+        """
         stop = stop_event if stop_event is not None else self._stop
         obs, _ = self.env.reset(seed=self._seed, options=None if self._initial_state is None
                                 else {"state": self._initial_state})
@@ -177,6 +190,7 @@ class FirmwareEmulator:
         self._ready.set()
         next_tick = self._t0
         period = self.period_s / (1.0 + self.drift)
+        self._step_at = math.inf
         try:
             while not stop.is_set():
                 now = time.monotonic()
@@ -184,8 +198,13 @@ class FirmwareEmulator:
                     self._requests.popleft()(now)
                 self._scheduled_faults(now)
                 if self._master is None and now >= self._reopen_at:
+                    if self._reboot_on_replug:
+                        self._reboot(now)
                     self._open_pty()
                 self._flush(now)
+                if now >= self._step_at:
+                    self._step_physics()
+                    continue
                 if now >= next_tick:
                     self._tick(now)
                     next_tick += period
@@ -193,7 +212,7 @@ class FirmwareEmulator:
                         self.stats["overruns"] += 1
                         next_tick = now + period
                     continue
-                wait = next_tick - now
+                wait = min(next_tick, self._step_at) - now
                 if self._delayed:
                     wait = min(wait, self._delayed[0][0] - now)
                 if self._master is None:
@@ -226,6 +245,7 @@ class FirmwareEmulator:
         self._delayed: deque[tuple[float, int, bytes]] = deque()
         self._stalled_until = 0.0
         self._reopen_at = math.inf
+        self._reboot_on_replug = False
 
     def _tick(self, now: float) -> None:
         cfg = self._config
@@ -257,10 +277,18 @@ class FirmwareEmulator:
         device_us = int((now - self._t0) * (1.0 + self.drift) * 1e6)
         state = proto.State(self._seq & 0xFFFFFFFF, device_us, counts[0], counts[1],
                             self._output_mv, flags)
+        if self._step_at != math.inf:      # the host starved us of the half period
+            self._step_physics()
         self._send_state(state, now)
         self._seq += 1
         self.stats["ticks"] += 1
-        action = self._output_mv / 1000.0 / self.env.task.max_voltage_v
+        self._step_voltage_mv = self._output_mv
+        self._step_at = now + 0.5 * self.period_s
+
+    def _step_physics(self) -> None:
+        """The pendulum's motion over the tick, under the voltage chosen at its start."""
+        self._step_at = math.inf
+        action = self._step_voltage_mv / 1000.0 / self.env.task.max_voltage_v
         obs, *_ = self.env.step(np.array([action]))
         self._obs = np.asarray(obs, dtype=float)
 
@@ -442,13 +470,24 @@ class FirmwareEmulator:
         except FileNotFoundError:
             pass
 
-    def _unplug(self, now: float, duration_s: float) -> None:
+    def _unplug(self, now: float, duration_s: float, reboot: bool = False) -> None:
         if self._master is None:
             return
         self.stats["disconnects"] += 1
         self._log(f"firmware emulator: unplugged for {duration_s} s")
         self._close_pty()
         self._reopen_at = now + duration_s
+        self._reboot_on_replug = reboot
+
+    def _reboot(self, now: float) -> None:
+        """Power-on state: no Config, seq and device clock from 0 (the pendulum stays put)."""
+        reopen_at, step_at = self._reopen_at, self._step_at
+        tx = self._tx
+        self._reset_firmware()
+        self._tx, self._reopen_at, self._step_at = tx, reopen_at, step_at
+        self._t0 = now
+        self.stats["reboots"] += 1
+        self._log("firmware emulator: rebooted")
 
 
 def _wrap_i32(value: int) -> int:

@@ -3,10 +3,13 @@
 The serial backend against the firmware emulator over a pty is in test_emulator.py.
 """
 import math
+import os
+import time
 
 import numpy as np
 import pytest
 
+from rthcp_core import protocol as proto
 from rthcp_core.backends import (Backend, DeviceClock, DeviceError, SafeBackend, SerialBackend,
                                  SimBackend)
 from rthcp_core.config import SafetyConfig, SerialConfig
@@ -135,3 +138,180 @@ def test_serial_backend_refuses_bad_arguments():
         SerialBackend().read(0.0)
     with pytest.raises(InvalidInput, match="voltage_v"):
         SerialBackend().write(math.nan)
+
+
+# --------------------------------------------------------------------------- serial, scripted
+
+class ScriptedPort:
+    """A device behind a pipe, driven by the test: answers Hello and Config at once, sends
+    the States it is given; ``unplug()`` makes the next read fail as a vanished USB port."""
+
+    def __init__(self, states=()):
+        self._r, self._w = os.pipe()
+        self._parser = proto.StreamParser()
+        self._pending = list(states)
+        self.commands: list[int] = []
+
+    def fileno(self):
+        return self._r
+
+    def reset_input_buffer(self):
+        pass
+
+    def write(self, data):
+        for msg in self._parser.feed(data):
+            if isinstance(msg, proto.Hello):
+                os.write(self._w, proto.encode(proto.Hello(1, "scripted", (0, 0, 1))))
+            elif isinstance(msg, proto.Config):
+                os.write(self._w, proto.encode(msg))
+                self.send(self._pending)
+            elif isinstance(msg, proto.Command):
+                self.commands.append(msg.voltage_mv)
+        return len(data)
+
+    def send(self, states):
+        os.write(self._w, b"".join(proto.encode(s) for s in states))
+
+    def unplug(self):
+        os.close(self._w)       # the read end turns readable and returns no data
+        self._w = None
+
+    def read(self, size):
+        data = os.read(self._r, size)
+        if not data:
+            raise OSError(5, "Input/output error (unplugged)")
+        return data
+
+    def flush(self):
+        pass
+
+    def close(self):
+        for fd in (self._r, self._w):
+            if fd is not None:
+                os.close(fd)
+        self._r = self._w = None
+
+
+def _states(seqs, t0_us=0):
+    return [proto.State(seq, t0_us + 20_000 * i, 10 * seq, 0, 0, proto.StatusFlag.CONFIGURED)
+            for i, seq in enumerate(seqs)]
+
+
+def _scripted_backend(ports, **overrides):
+    opened = []
+
+    def factory(**kwargs):
+        opened.append(ports[len(opened)])
+        return opened[-1]
+
+    overrides.setdefault("reconnect_backoff_s", 0.01)
+    backend = SerialBackend(SerialConfig(port="scripted", **overrides), serial_factory=factory)
+    return backend, opened
+
+
+def _read_n(backend, n, timeout_s=2.0):
+    samples, deadline = [], time.monotonic() + timeout_s
+    while len(samples) < n:
+        assert time.monotonic() < deadline, backend.diagnostics()
+        sample = backend.read(0.05)
+        if sample is not None:
+            samples.append(sample)
+    return samples
+
+
+def test_ticks_lost_across_a_reconnect_are_missed_ticks():
+    first = ScriptedPort(_states(range(10)))
+    second = ScriptedPort(_states(range(17, 22), t0_us=17 * 20_000))  # the device kept ticking
+    backend, opened = _scripted_backend([first, second])
+    with backend:
+        before = _read_n(backend, 10)
+        first.unplug()
+        after = _read_n(backend, 5)
+        diag = backend.diagnostics()
+    assert [s.seq for s in before + after] == list(range(10)) + list(range(17, 22))
+    assert diag["outages"] == 1 and diag["reconnects"] == 1 and len(opened) == 2
+    assert diag["missed_ticks"] == 7 and diag["outage_missed_ticks"] == 7
+    assert diag["seq_gaps"] == 0 and diag["seq_resets"] == 0
+
+
+def test_a_device_that_rebooted_during_the_outage_counts_its_ticks_from_zero():
+    first = ScriptedPort(_states(range(100, 110), t0_us=2_000_000))
+    second = ScriptedPort(_states(range(3, 8), t0_us=3 * 20_000))     # seq and clock restarted
+    backend, _ = _scripted_backend([first, second])
+    with backend:
+        _read_n(backend, 10)
+        first.unplug()
+        after = _read_n(backend, 5)
+        diag = backend.diagnostics()
+    assert after[0].seq == 3 and np.all(after[0].velocities_rad_s == 0.0)
+    assert diag["missed_ticks"] == 3 and diag["seq_resets"] == 1
+    # in-stream: a gap of 2 ticks is one gap and 2 missed ticks
+    port = ScriptedPort(_states([0, 1, 4, 5]))
+    backend, _ = _scripted_backend([port])
+    with backend:
+        assert [s.seq for s in _read_n(backend, 4)] == [0, 1, 4, 5]
+        diag = backend.diagnostics()
+    assert diag["seq_gaps"] == 1 and diag["missed_ticks"] == 2 and diag["outages"] == 0
+
+
+def test_a_host_that_was_not_scheduled_reads_what_arrived_instead_of_reconnecting():
+    port = ScriptedPort(_states([0]))
+    backend, opened = _scripted_backend([port], stall_timeout_s=0.2)
+    with backend:
+        _read_n(backend, 1)
+        port.send(_states([1], t0_us=20_000))
+        backend._last_rx -= 5.0          # as if this thread had been descheduled for 5 s
+        sample = backend.read(0.5)
+        diag = backend.diagnostics()
+    assert sample is not None and sample.seq == 1
+    assert diag["outages"] == 0 and diag["stalls"] == 0 and len(opened) == 1
+
+
+def test_a_silent_device_is_a_stall_on_the_open_port_then_a_reopen():
+    port = ScriptedPort(_states([0]))
+    spare = ScriptedPort(_states([40], t0_us=40 * 20_000))
+    backend, opened = _scripted_backend([port, spare], stall_timeout_s=0.1, stall_reopen_s=0.4)
+    with backend:
+        _read_n(backend, 1)
+        assert backend.read(0.2) is None
+        diag = backend.diagnostics()
+        assert backend.phase == "stalled" and diag["outages"] == 1 and diag["stalls"] == 1
+        assert not diag["connected"] and len(opened) == 1
+        backend.write(1.0)                 # dropped: the firmware watchdog holds 0 V
+        backend.write(0.0)                 # 0 V always goes out while the port is open
+        assert port.commands == [0] and diag["writes_dropped"] == 0
+        port.send(_states([12], t0_us=12 * 20_000))
+        assert backend.read(0.5).seq == 12
+        diag = backend.diagnostics()
+        assert backend.phase == "streaming" and diag["stall_recoveries"] == 1
+        assert diag["missed_ticks"] == 11 and diag["reconnects"] == 0 and len(opened) == 1
+        assert diag["outage_s_total"] > 0.0 and diag["outage_s_current"] == 0.0
+        # silence beyond stall_reopen_s: the port is reopened
+        sample = _read_n(backend, 1, timeout_s=3.0)[0]
+        diag = backend.diagnostics()
+    assert sample.seq == 40 and len(opened) == 2
+    assert diag["outages"] == 2 and diag["reconnects"] == 1 and diag["missed_ticks"] == 11 + 27
+    assert "stalled" in diag["outage_cause"] and "reopening" in diag["last_error"]
+
+
+def test_a_device_that_lost_its_config_is_configured_again():
+    port = ScriptedPort(_states(range(5), t0_us=1_000_000))
+    backend, _ = _scripted_backend([port])
+    with backend:
+        _read_n(backend, 5)
+        # it restarted: unconfigured States from 0; the host's Hello and Config bring it back
+        port._pending = _states(range(3, 6), t0_us=60_000)
+        port.send([proto.State(k, 20_000 * k, 0, 0, 0, 0) for k in range(2)])
+        after = _read_n(backend, 3)
+        diag = backend.diagnostics()
+    assert [s.seq for s in after] == [3, 4, 5]
+    assert diag["device_restarts"] == 1 and diag["missed_ticks"] == 3
+    assert diag["states_before_handshake"] >= 1 and diag["outages"] == 0
+
+
+def test_a_duplicated_state_is_delivered_once():
+    port = ScriptedPort(_states([0, 1]) + _states([1], t0_us=20_000) + _states([2], 40_000))
+    backend, _ = _scripted_backend([port])
+    with backend:
+        assert [s.seq for s in _read_n(backend, 3)] == [0, 1, 2]
+        assert backend.diagnostics()["duplicate_states"] == 1

@@ -120,8 +120,45 @@ def test_unplug_and_replug_is_recovered_and_reported(emulator):
     assert diag["outages"] == 1 and diag["reconnects"] == 1
     assert diag["outage_s_total"] > 0.25
     assert "disconnected" in diag["outage_cause"] or "Input/output" in diag["outage_cause"]
-    assert diag["seq_gaps"] == 0                         # a new stream, not a gap
+    assert diag["seq_gaps"] == 0                         # an outage, not an in-stream gap
+    assert diag["missed_ticks"] == diag["outage_missed_ticks"] == \
+        after[0].seq - before[-1].seq - 1                # every tick it sent meanwhile
     assert emulator.stats["pty_opens"] == 2
+
+
+def test_a_board_rebooted_by_the_unplug_starts_a_new_stream(emulator):
+    with backend_for(emulator, reconnect_backoff_s=0.02, reconnect_backoff_max_s=0.1) as backend:
+        before = stream(backend, 5, voltage_v=0.0)
+        emulator.disconnect(0.3, reboot=True)
+        after = []
+        deadline = time.monotonic() + 3.0
+        while len(after) < 5 and time.monotonic() < deadline:
+            sample = backend.read(0.05)
+            if sample is not None:
+                after.append(sample)
+            backend.write(0.0)
+        diag = backend.diagnostics()
+    assert len(after) == 5 and emulator.stats["reboots"] == 1
+    assert after[0].seq < before[-1].seq and after[0].device_time_s < before[-1].device_time_s
+    assert diag["seq_resets"] == 1 and diag["missed_ticks"] == after[0].seq  # from 0 at boot
+    assert [s.seq for s in after] == list(range(after[0].seq, after[0].seq + 5))
+
+
+def test_a_firmware_reset_behind_an_open_port_is_configured_again(emulator):
+    with backend_for(emulator) as backend:
+        stream(backend, 5, voltage_v=0.5)
+        emulator.reboot()
+        after = []
+        deadline = time.monotonic() + 3.0
+        while len(after) < 5 and time.monotonic() < deadline:
+            sample = backend.read(0.05)
+            if sample is not None:
+                after.append(sample)
+                backend.write(0.5)
+        diag = backend.diagnostics()
+    assert len(after) == 5 and diag["device_restarts"] == 1 and diag["outages"] == 0
+    assert diag["missed_ticks"] == after[0].seq and emulator.stats["configs"] == 2
+    assert after[-1].applied_voltage_v == 0.5 and after[-1].flags & StatusFlag.CONFIGURED
 
 
 def test_writes_from_another_thread_survive_an_unplug(emulator):
@@ -152,9 +189,30 @@ def test_writes_from_another_thread_survive_an_unplug(emulator):
     assert errors == []
 
 
-def test_a_stalled_device_counts_as_an_outage_and_recovers(emulator):
-    with backend_for(emulator, stall_timeout_s=0.15, reconnect_backoff_s=0.02,
-                     handshake_timeout_s=0.2) as backend:
+def test_a_short_stall_is_an_outage_on_the_open_port_and_no_tick_is_discarded(emulator):
+    with backend_for(emulator, stall_timeout_s=0.1, stall_reopen_s=2.0) as backend:
+        before = stream(backend, 3, voltage_v=0.0)
+        emulator.stall(0.35)
+        after, nones = [], 0
+        deadline = time.monotonic() + 3.0
+        while len(after) < 3 and time.monotonic() < deadline:
+            sample = backend.read(0.05)
+            if sample is None:
+                nones += 1
+            else:
+                after.append(sample)
+            backend.write(0.0)
+        diag = backend.diagnostics()
+    assert len(after) == 3 and nones >= 2
+    assert diag["outages"] == 1 and diag["stalls"] == 1 and diag["stall_recoveries"] == 1
+    assert diag["reconnects"] == 0 and emulator.stats["pty_opens"] == 1
+    assert diag["missed_ticks"] == after[0].seq - before[-1].seq - 1 > 10
+    assert "stalled" in diag["outage_cause"] and diag["outage_s_total"] > 0.1
+
+
+def test_a_long_stall_reopens_the_port_and_recovers(emulator):
+    with backend_for(emulator, stall_timeout_s=0.1, stall_reopen_s=0.2, reconnect_backoff_s=0.02,
+                     handshake_timeout_s=0.5) as backend:
         stream(backend, 3, voltage_v=0.0)
         emulator.stall(0.4)
         got = None
