@@ -200,12 +200,10 @@ class PlannerConfig:
     dtype: str = "float32"           # "float32" | "bfloat16" (autocast for the networks)
     threads: int = 1                 # torch intra-op threads while planning
     torch_compile: bool = False      # torch.compile the plan when built (optional; needs g++)
-    pack_weights: bool = True        # plan on oneDNN-prepacked copies of the 400x300 layers
 
     def __post_init__(self) -> None:
-        for name in ("torch_compile", "pack_weights", "warm_start"):
-            _require(isinstance(getattr(self, name), bool), f"PlannerConfig.{name}",
-                     getattr(self, name), "must be true or false")
+        _require(isinstance(self.torch_compile, bool), "PlannerConfig.torch_compile",
+                 self.torch_compile, "must be true or false")
         _positive(self, "population", "iterations", "horizon", "elites", "temperature",
                   "init_std", "threads")
         _non_negative(self, "policy_samples", "min_std", "policy_noise_std")
