@@ -104,6 +104,8 @@ class FirmwareEmulator:
         self.slave_path: str | None = None
         self.stats: Counter[str] = Counter()
         self.send_times: dict[int, float] | None = {} if record_send_times else None
+        #: with record_send_times, every State made (sent or not), by seq (tests, benchmarks)
+        self.state_log: dict[int, proto.State] | None = {} if record_send_times else None
         self._requests: deque[Callable[[float], None]] = deque()
         self._stop = threading.Event()
         self._thread: threading.Thread | None = None
@@ -248,6 +250,8 @@ class FirmwareEmulator:
         self._reboot_on_replug = False
 
     def _tick(self, now: float) -> None:
+        if self._step_at != math.inf:      # the OS starved us of the half period
+            self._step_physics()
         cfg = self._config
         if cfg is not None and self._last_command_s is not None and \
                 (now - self._last_command_s) * 1000.0 > cfg.watchdog_ms:
@@ -277,8 +281,8 @@ class FirmwareEmulator:
         device_us = int((now - self._t0) * (1.0 + self.drift) * 1e6)
         state = proto.State(self._seq & 0xFFFFFFFF, device_us, counts[0], counts[1],
                             self._output_mv, flags)
-        if self._step_at != math.inf:      # the host starved us of the half period
-            self._step_physics()
+        if self.state_log is not None:
+            self.state_log[state.seq] = state
         self._send_state(state, now)
         self._seq += 1
         self.stats["ticks"] += 1

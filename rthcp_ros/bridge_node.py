@@ -9,7 +9,13 @@ episode terminates, no command for more than ``safety.command_timeout_ticks`` ->
 
 Ticks: ``sim`` steps the twin from a dedicated thread on a wall-clock schedule
 (time.monotonic, sleep until the next period; rclpy timers jitter by milliseconds under
-load); ``serial`` is paced by the device's stream. Episodes: published on /rthcp/episode;
+load); ``serial`` is paced by the device's stream, and its joint states are stamped with
+the device's measurement time mapped onto ROS time (backends.DeviceClock), not with the
+moment they happened to arrive. On a tick that keeps the voltage the device already holds,
+the joint state is published before that keep-alive write goes out; a changed voltage (a
+trip, a timeout) is written first. /diagnostics carries the serial link's counters
+(``serial_*``: sequence gaps, missed ticks, outages) and ``serial_rx_to_publish_ms_*``,
+the host's part of the serial path (State bytes read -> joint state published). Episodes: published on /rthcp/episode;
 one ends on a safety trip, the task's termination, its step limit or a /furuta/reset call;
 the next starts after the reset (the twin restarts at rest; the robot runs HomingRoutine).
 """
@@ -89,6 +95,8 @@ class BridgeNode(Node):
         self.read_timeouts = 0
         self.jitter = TickJitter(self.period_s)
         self.work_ms = Rolling()               # wake -> joint state published
+        self.rx_to_publish_ms = Rolling()      # serial: State bytes read -> published
+        self._ros_minus_monotonic_ns = self._clock_offset_ns()
 
         self.state_pub = self.create_publisher(JointState, common.JOINT_STATES,
                                                common.JOINT_STATES_QOS)
@@ -105,6 +113,17 @@ class BridgeNode(Node):
         self._thread.start()
         self.get_logger().info(f"bridge ready: backend {self.params.backend}, dt "
                                f"{self.period_s} s, V_max {self.safety_config.max_voltage_v} V")
+
+    def _clock_offset_ns(self) -> int:
+        """ROS time - time.monotonic in ns, from the tightest of a few paired readings."""
+        best = None
+        for _ in range(5):
+            before = time.monotonic_ns()
+            ros_ns = common.now_ns(self)
+            after = time.monotonic_ns()
+            if best is None or after - before < best[0]:
+                best = (after - before, ros_ns - (before + after) // 2)
+        return best[1]
 
     def _episode_seed(self, episode: int) -> int:
         return self.run.seed * 100_003 + episode
@@ -177,9 +196,11 @@ class BridgeNode(Node):
         if sample is None:
             self.read_timeouts += 1
             return
-        stamp_ns = common.now_ns(self)
-        if wake_s is None:
+        if wake_s is None:   # serial: the device's clock, mapped onto ROS time
+            stamp_ns = int(sample.stamp_s * 1e9) + self._ros_minus_monotonic_ns
             self.jitter.tick(sample.host_time_s)
+        else:
+            stamp_ns = common.now_ns(self)
         state = sample.state
         with self._lock:
             if self.params.backend == "sim":
@@ -201,11 +222,19 @@ class BridgeNode(Node):
                         self.get_logger().warning(f"homing ended with {step.phase}")
                     self.phase = "start"
             voltage_v, _ = self.safety.output(sample.seq)
-            self.backend.write(voltage_v)
-            self._written_v = voltage_v
+            keep_alive = voltage_v == self._written_v and wake_s is None
+            if not keep_alive:              # a change (trip, timeout, homing) goes out first
+                self.backend.write(voltage_v)
+                self._written_v = voltage_v
         for event in events[:1 if events and events[0].event == "start" else 0]:
             self._publish_event(event)
         self._publish_state(stamp_ns, state, applied_v)
+        if wake_s is None:
+            self.rx_to_publish_ms.add((time.monotonic() - sample.host_time_s) * 1e3)
+        if keep_alive:
+            with self._lock:                # a command may have arrived meanwhile: it wins
+                if self._written_v == voltage_v:
+                    self.backend.write(voltage_v)
         for event in events:
             if event.event == "end":
                 self._publish_event(event)
@@ -303,10 +332,31 @@ class BridgeNode(Node):
                   "safety_tripped": self.safety.tripped or "none"}
         for name, count in sorted(self.safety.trips.items()):
             values[f"trips_{name}"] = count
+        if self.params.backend == "serial":
+            values.update(self.serial_values())
+        return values
+
+    #: SerialBackend.diagnostics() keys reported as ``serial_<key>``
+    SERIAL_KEYS = ("phase", "connected", "firmware", "states", "seq_gaps", "missed_ticks",
+                   "outage_missed_ticks", "seq_resets", "duplicate_states", "outages",
+                   "stalls", "stall_recoveries", "reconnects", "device_restarts",
+                   "writes_dropped", "watchdog_states", "outage_s_current", "outage_s_total",
+                   "outage_cause", "last_error", "last_fault")
+
+    def serial_values(self) -> dict:
+        diag = self.backend.diagnostics()
+        values = {f"serial_{key}": diag[key] for key in self.SERIAL_KEYS}
+        values["serial_parser_errors"] = diag["parser"]["errors"]
+        values["serial_rx_to_publish_ms_p50"] = self.rx_to_publish_ms.percentile(50)
+        values["serial_rx_to_publish_ms_p99"] = self.rx_to_publish_ms.percentile(99)
+        values["serial_rx_to_publish_ms_max"] = self.rx_to_publish_ms.max()
         return values
 
     def collect(self):
         values = self.values()
+        if self.params.backend == "serial" and not values["serial_connected"]:
+            return (common.Diagnostics.WARN, f"serial link {values['serial_phase']}: "
+                    f"{values['serial_outage_cause'] or values['serial_last_error']}", values)
         if self.safety.tripped:
             return common.Diagnostics.WARN, f"safety trip: {self.safety.tripped}", values
         return common.Diagnostics.OK, f"{self.phase} {self.episode}", values

@@ -1,0 +1,130 @@
+"""The bridge with ``backend: serial`` as a real process, against the firmware emulator on a
+pty (in this process, so the test can see the emulated amplifier and inject faults).
+
+One run covers the issue's list: joint states stamped with the device's clock, one per
+device tick; commands applied by the device; /diagnostics reporting sequence gaps and an
+unplug; 0 V commanded when the node shuts down. The assertions are on sequence numbers,
+counters and voltages, never on how fast anything was.
+"""
+from __future__ import annotations
+
+import threading
+import time
+
+import numpy as np
+
+from rthcp_core.emulator import FaultInjection, FirmwareEmulator
+from rthcp_core.sensing import Encoder
+
+VOLTS = 0.4                # small enough that the rotor settles well inside its limit
+
+
+def _align(received, state_log, window):
+    """The seq of the State behind received[-window], found by matching positions exactly."""
+    encoder = Encoder(2048, 1)
+    positions = np.array([r[1] for r in received[-window:]])
+    matches = []
+    for seq in sorted(state_log):
+        run = [state_log.get(seq + k) for k in range(window)]
+        if None in run:
+            continue
+        angles = np.array([(encoder.to_radians(s.rotor_counts),
+                            encoder.to_radians(s.pendulum_counts)) for s in run])
+        if np.array_equal(angles, positions):
+            matches.append(seq)
+    return matches
+
+
+def test_bridge_serial_end_to_end(graph, probe):
+    from sensor_msgs.msg import JointState
+    from std_msgs.msg import Float64MultiArray
+
+    from rthcp_ros import common
+
+    received: list[tuple[int, tuple[float, float], float]] = []   # (stamp ns, position, effort)
+    respond = threading.Event()
+    command_pub = probe.node.create_publisher(Float64MultiArray, common.COMMAND,
+                                              common.COMMAND_QOS)
+
+    def on_state(msg):
+        stamp = msg.header.stamp.sec * 10**9 + msg.header.stamp.nanosec
+        received.append((stamp, (msg.position[0], msg.position[1]), msg.effort[0]))
+        if respond.is_set():                       # one command per state, as the executor
+            command_pub.publish(Float64MultiArray(data=[VOLTS]))
+
+    probe.node.create_subscription(JointState, common.JOINT_STATES, on_state,
+                                   common.JOINT_STATES_QOS)
+    emulator = FirmwareEmulator(seed=0, faults=FaultInjection(), record_send_times=True).start()
+    try:
+        bridge = graph.start(
+            "bridge", "backend:=serial", f"serial.port:={emulator.port}",
+            "serial.watchdog_ms:=5000",            # a 0 V output can only be a command
+            "serial.reconnect_backoff_max_s:=0.2", "safety.command_timeout_ticks:=1000",
+            "task.episode_steps:=5000", "realtime_priority:=0", "diagnostics_period_s:=0.25",
+            "wait_for_subscribers:=1")
+        assert graph.wait_log("bridge", "bridge ready", 60), bridge.log()[-3000:]
+
+        # homing first (the robot cannot teleport), then an episode that takes commands
+        assert probe.wait_for(lambda: probe.diag("bridge", "phase") == "episode", 30, graph), \
+            (probe.diagnostics.get("bridge"), bridge.log()[-2000:])
+        respond.set()
+        assert probe.wait_for(lambda: emulator.output_voltage_v == VOLTS, 10, graph)
+        assert probe.wait_for(lambda: any(e == VOLTS for _, _, e in received[-10:]), 5, graph)
+        time.sleep(1.0)                            # the rotor moves: positions are unique
+
+        # one joint state per device tick, stamped with the device's clock: the stamps step
+        # exactly as the device time does (up to DeviceClock's 200 ppm drift allowance and
+        # the rare step down when a less delayed State arrives), not as arrivals jitter
+        window = 40
+        snapshot = list(received)
+        log = dict(emulator.state_log)
+        matches = _align(snapshot, log, window)
+        assert len(matches) == 1, (len(matches), snapshot[-window:])
+        seqs = range(matches[0], matches[0] + window)
+        device_ns = np.array([log[s].device_time_us * 1000 for s in seqs], dtype=np.int64)
+        stamps = np.array([r[0] for r in snapshot[-window:]], dtype=np.int64)
+        excess_ns = np.diff(stamps) - np.diff(device_ns)
+        assert excess_ns.max() <= 5_000, excess_ns               # never later than allowed
+        assert np.median(np.abs(excess_ns)) <= 5_000, excess_ns
+        assert abs(np.median(np.diff(device_ns)) - 20_000_000) < 1_000_000   # 50 Hz device
+        assert all(log[s].applied_voltage_mv == 1000 * VOLTS for s in seqs[1:])
+
+        # dropped frames: sequence gaps and missed ticks in /diagnostics
+        assert probe.diag("bridge", "serial_seq_gaps") == 0
+        emulator.faults.drop_probability = 0.3
+        assert probe.wait_for(lambda: (probe.diag("bridge", "serial_seq_gaps") or 0) >= 3, 10,
+                              graph), probe.diagnostics.get("bridge")
+        emulator.faults.drop_probability = 0.0
+        assert probe.diag("bridge", "serial_missed_ticks") >= probe.diag("bridge",
+                                                                          "serial_seq_gaps")
+
+        # unplugged for 0.6 s: an outage, reported while it lasts and counted once recovered
+        outage_seen = threading.Event()
+        ticks_before = probe.diag("bridge", "ticks")
+        emulator.disconnect(0.6)
+        assert probe.wait_for(lambda: probe.diag("bridge", "serial_connected") == "false"
+                              and outage_seen.set() is None, 5, graph), \
+            probe.diagnostics.get("bridge")
+        assert probe.wait_for(lambda: probe.diag("bridge", "serial_reconnects") == 1
+                              and probe.diag("bridge", "ticks") > ticks_before + 10, 10, graph), \
+            probe.diagnostics.get("bridge")
+        diag = probe.diagnostics["bridge"]
+        assert diag["serial_outages"] == 1 and diag["serial_outage_s_total"] > 0.3, diag
+        assert diag["serial_outage_missed_ticks"] >= 20 and diag["serial_outage_cause"], diag
+        assert diag["serial_connected"] == "true" and diag["serial_parser_errors"] == 0, diag
+
+        # commands flow again after the replug; then they stop with VOLTS held ...
+        assert probe.wait_for(lambda: emulator.output_voltage_v == VOLTS
+                              and probe.diag("bridge", "phase") == "episode", 10, graph)
+        respond.clear()
+        time.sleep(0.3)
+        assert emulator.output_voltage_v == VOLTS      # held: the timeout is 1000 ticks
+        # ... and the node's shutdown commands 0 V (the 5 s watchdog has not tripped)
+        summary = graph.stop("bridge")
+        assert probe.wait_for(lambda: emulator.output_voltage_v == 0.0, 2)
+        assert not emulator.watchdog_tripped
+    finally:
+        emulator.stop()
+    assert summary["serial_missed_ticks"] >= summary["serial_outage_missed_ticks"] >= 20
+    assert summary["ticks"] == summary["serial_states"], summary    # each tick published once
+    assert summary["serial_states"] > 100 and summary["safety_tripped"] == "none", summary
