@@ -89,7 +89,7 @@ planner:
   warm_start: true
   dtype: float32
   threads: 1
-  torch_compile: false
+  torch_compile: true
 
 schedule:
   total_steps: 20000

@@ -199,7 +199,7 @@ class PlannerConfig:
     warm_start: bool = True          # start from the previous plan's mean, shifted
     dtype: str = "float32"           # "float32" | "bfloat16" (autocast for the networks)
     threads: int = 1                 # torch intra-op threads while planning
-    torch_compile: bool = False      # torch.compile the plan when built (optional; needs g++)
+    torch_compile: bool = True       # torch.compile the plan (needs g++; else falls back to eager)
 
     def __post_init__(self) -> None:
         _require(isinstance(self.torch_compile, bool), "PlannerConfig.torch_compile",

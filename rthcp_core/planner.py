@@ -22,8 +22,11 @@ work is arranged by op count:
 * rewards, terminations, masks and discounting run once per iteration on the whole [H, N]
   trajectory, not once per step; no host sync inside the loops;
 * the whole decision after the random draws (``_cem``) is one pure function of tensors,
-  so ``cfg.torch_compile`` hands it to ``torch.compile`` unchanged; eager stays the
-  default (compiling needs a C++ compiler and about a minute, paid in ``warmup``).
+  so ``cfg.torch_compile`` (the default) hands it to ``torch.compile`` unchanged. Inductor
+  fuses the model's element-wise ops, which halves a plan (22 -> 11 ms at the paper's
+  settings); compiling needs a C++ compiler and takes about a minute the first time (seconds
+  from Inductor's cache), paid in ``warmup``. Where it fails the planner says why, once, and
+  plans eagerly: same decisions, twice the time.
 
 What is returned is the best sequence scored, not the weighted mean: it is a trajectory the
 model actually evaluated, so its predicted return is known, and the mean of a multi-modal
@@ -34,6 +37,7 @@ returned too, for the next plan's warm start.
 from __future__ import annotations
 
 import contextlib
+import logging
 from dataclasses import dataclass
 from typing import Any, Callable, Protocol
 
@@ -43,6 +47,8 @@ import torch
 from rthcp_core import task as task_fn
 from rthcp_core.config import PlannerConfig, TaskConfig
 from rthcp_core.validation import InvalidInput, require_finite
+
+log = logging.getLogger(__name__)
 
 
 class DynamicsModel(Protocol):
@@ -262,12 +268,14 @@ def plan(state: Any, pending_actions: Any, model: DynamicsModel, actor: Actor,
 
 
 def compiled_kernel() -> Callable[..., Any]:
-    """``_cem`` through torch.compile (optional; needs a C++ compiler).
+    """``_cem`` through torch.compile (the default; needs a C++ compiler).
 
     Inductor fuses the model's element-wise ops and, with its C++ wrapper, launches the
     ~600 kernels of a plan without a Python call each. Parameters stay graph inputs (no
-    freezing), so in-place TD3 / model updates are seen by the next plan. Compiling takes
-    tens of seconds per shape, paid on the first plan (``HybridPlanner.warmup``).
+    freezing), so in-place TD3 / model updates are seen by the next plan, and networks
+    swapped for new objects of the same shapes reuse the compiled graph. Compiling takes
+    about a minute per shape (d), seconds from Inductor's on-disk cache, paid on the first
+    plan (``HybridPlanner.warmup``).
     """
     return torch.compile(_cem, dynamic=False, options={"cpp_wrapper": True})
 
@@ -281,6 +289,8 @@ class HybridPlanner:
 
     def __init__(self, model: DynamicsModel, agent: Any, cfg: PlannerConfig,
                  task: TaskConfig, seed: int) -> None:
+        #: why torch.compile was given up (the planner then runs eagerly), None otherwise
+        self.compile_error: str | None = None
         self.cfg = cfg
         self.task = task
         self.seed = seed
@@ -315,13 +325,34 @@ class HybridPlanner:
         if threads != self.cfg.threads:
             torch.set_num_threads(self.cfg.threads)
         try:
-            with torch.inference_mode():
-                result = plan(state, pending_actions, self.model, self.agent.actor,
-                              self.agent.critic1, self.agent.critic2, self.cfg, self.task,
-                              self.generator, warm_start_mean=self._previous_mean,
-                              kernel=self._kernel)
+            result = self._plan(state, pending_actions)
         finally:
             if threads != self.cfg.threads:
                 torch.set_num_threads(threads)
         self._previous_mean = result.mean
         return result
+
+    @property
+    def compiled(self) -> bool:
+        return self._kernel is not _cem
+
+    def _plan(self, state: Any, pending_actions: Any) -> PlanResult:
+        generator_state = self.generator.get_state()
+        try:
+            with torch.inference_mode():
+                return plan(state, pending_actions, self.model, self.agent.actor,
+                            self.agent.critic1, self.agent.critic2, self.cfg, self.task,
+                            self.generator, warm_start_mean=self._previous_mean,
+                            kernel=self._kernel)
+        except InvalidInput:
+            raise
+        except Exception as err:    # noqa: BLE001 - any compiler failure: plan eagerly
+            if not self.compiled:
+                raise
+            self.compile_error = f"{type(err).__name__}: {str(err).strip()[:500]}"
+            log.warning("torch.compile of the planner failed, planning eagerly (about "
+                        "twice as slow; set planner.torch_compile: false to skip the "
+                        "attempt): %s", self.compile_error)
+            self._kernel = _cem
+            self.generator.set_state(generator_state)
+            return self._plan(state, pending_actions)

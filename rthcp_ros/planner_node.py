@@ -296,6 +296,8 @@ class PlannerNode(Node):
         return {"algorithm": self.run.algorithm, "d": self.delay_steps,
                 "realtime": self.realtime,
                 "horizon": self.run.planner.horizon,
+                "compiled": self.hybrid is not None and self.hybrid.compiled,
+                "compile_error": (self.hybrid.compile_error or "") if self.hybrid else "",
                 "t_i_ms_p50": self.plan_times_ms.percentile(50),
                 "t_i_ms_p99": self.plan_times_ms.percentile(99),
                 "t_i_ms_max": self.plan_times_ms.max(),

@@ -12,7 +12,8 @@ from rthcp_core.planner import HybridPlanner
 from rthcp_core.td3 import TD3Agent
 from rthcp_core.validation import InvalidInput
 
-TINY = PlannerConfig(population=16, policy_samples=4, iterations=2, horizon=3, elites=4)
+TINY = PlannerConfig(population=16, policy_samples=4, iterations=2, horizon=3, elites=4,
+                     torch_compile=False)
 TINY_NETS = TD3Config(hidden_sizes=[8, 8])
 
 

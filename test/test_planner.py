@@ -78,6 +78,12 @@ class ToyAgent:
     critic2: ConstantCritic = dataclasses.field(default_factory=ConstantCritic)
 
 
+def eager(**fields) -> PlannerConfig:
+    """A planner config that plans eagerly: compiling every small test shape would take
+    minutes (the compiled path has its own test below)."""
+    return PlannerConfig(torch_compile=False, **fields)
+
+
 def _plan(model, actor, cfg, pending=(0.0, 0.0), seed=0, warm_start_mean=None,
           state=(0.0, math.pi, 0.0, 0.0)) -> PlanResult:
     with torch.inference_mode():
@@ -88,8 +94,8 @@ def _plan(model, actor, cfg, pending=(0.0, 0.0), seed=0, warm_start_mean=None,
 
 def test_recovers_known_optimum() -> None:
     targets = [0.0, 0.0, 0.5, -0.3, 0.8, 0.1, -0.6]       # ticks 0..6; d = 2 pending
-    cfg = PlannerConfig(population=400, policy_samples=20, iterations=6, horizon=5,
-                        elites=40, init_std=0.6)
+    cfg = eager(population=400, policy_samples=20, iterations=6, horizon=5,
+                elites=40, init_std=0.6)
     result = _plan(ClockModel(targets), OracleActor(constant=0.0), cfg)
     np.testing.assert_allclose(result.actions, targets[2:], atol=0.05)
     np.testing.assert_allclose(result.mean, targets[2:], atol=0.02)
@@ -105,7 +111,7 @@ def test_start_state_is_the_model_rolled_through_exactly_the_pending_actions() -
     model = ClockModel(targets)
     pending = [0.5, -0.1, 0.3]
     state = (0.1, 0.2, 0.0, 0.0)
-    cfg = PlannerConfig(population=60, policy_samples=10, iterations=2, horizon=4, elites=6)
+    cfg = eager(population=60, policy_samples=10, iterations=2, horizon=4, elites=6)
     result = _plan(model, OracleActor(constant=0.0), cfg, pending=pending, state=state)
 
     # the first d calls: batch 1, the pending actions in order, chained from s_k
@@ -130,8 +136,8 @@ def test_start_state_is_the_model_rolled_through_exactly_the_pending_actions() -
 
 def test_policy_share_comes_from_pi_rolled_through_the_model() -> None:
     targets = [0.0, 0.0, 0.7, 0.9, 0.6, 0.8, 0.75]           # out of the Gaussian's reach
-    cfg = PlannerConfig(population=200, policy_samples=10, iterations=1, horizon=5,
-                        elites=10, init_std=0.05, min_std=0.01, policy_noise_std=0.1)
+    cfg = eager(population=200, policy_samples=10, iterations=1, horizon=5,
+                elites=10, init_std=0.05, min_std=0.01, policy_noise_std=0.1)
     with_pi = _plan(ClockModel(targets), OracleActor(targets), cfg)
     # the noise-free pi rollout is the optimum here: pi acted on the predicted clock
     np.testing.assert_allclose(with_pi.actions, targets[2:], atol=1e-6)
@@ -143,8 +149,8 @@ def test_policy_share_comes_from_pi_rolled_through_the_model() -> None:
 
 def test_actions_and_mean_respect_the_bounds() -> None:
     targets = [1.7] * 8                                         # optimum beyond a = 1
-    cfg = PlannerConfig(population=200, policy_samples=20, iterations=3, horizon=5,
-                        elites=20, init_std=1.0)
+    cfg = eager(population=200, policy_samples=20, iterations=3, horizon=5,
+                elites=20, init_std=1.0)
     result = _plan(ClockModel(targets), OracleActor(constant=3.0), cfg)   # pi out of bounds
     assert np.all(np.abs(result.actions) <= 1.0) and np.all(np.abs(result.mean) <= 1.0)
     np.testing.assert_allclose(result.actions, 1.0)             # the clamped pi rollout
@@ -162,8 +168,8 @@ def test_warm_start_shifts_the_previous_mean_by_d() -> None:
     targets = [0.0] * 10
     prev = np.array([0.1, 0.2, 0.3, 0.4, 0.5])
     # a Gaussian too narrow to move: the plan is the initial mean
-    cfg = PlannerConfig(population=100, policy_samples=0, iterations=1, horizon=5, elites=5,
-                        init_std=1e-3, min_std=1e-3)
+    cfg = eager(population=100, policy_samples=0, iterations=1, horizon=5, elites=5,
+                init_std=1e-3, min_std=1e-3)
     warm = _plan(ClockModel(targets), OracleActor(constant=0.0), cfg, pending=[0.0, 0.0],
                  warm_start_mean=prev)
     np.testing.assert_allclose(warm.actions, [0.3, 0.4, 0.5, 0.0, 0.0], atol=5e-3)
@@ -174,7 +180,7 @@ def test_warm_start_shifts_the_previous_mean_by_d() -> None:
 
 def test_hybrid_planner_carries_the_warm_start_and_generator() -> None:
     targets = [0.3] * 12
-    cfg = PlannerConfig(population=80, policy_samples=8, iterations=2, horizon=5, elites=8)
+    cfg = eager(population=80, policy_samples=8, iterations=2, horizon=5, elites=8)
     planner = HybridPlanner(ClockModel(targets), ToyAgent(OracleActor(constant=0.0)), cfg,
                             TASK, seed=5)
     state, pending = np.array([0.0, 3.0, 0.0, 0.0]), np.array([0.1, 0.2])
@@ -204,7 +210,7 @@ def test_hybrid_planner_carries_the_warm_start_and_generator() -> None:
 def test_non_finite_input_is_refused_naming_it(state, pending, name) -> None:
     model = ClockModel([0.0] * 8)
     planner = HybridPlanner(model, ToyAgent(OracleActor(constant=0.0)),
-                            PlannerConfig(population=20, policy_samples=2, elites=2), TASK, 0)
+                            eager(population=20, policy_samples=2, elites=2), TASK, 0)
     with pytest.raises(InvalidInput, match=name):
         planner.plan(state, pending)
     assert model.calls == []                                    # refused before any work
@@ -212,7 +218,7 @@ def test_non_finite_input_is_refused_naming_it(state, pending, name) -> None:
 
 def test_wrong_shapes_are_refused() -> None:
     planner = HybridPlanner(ClockModel([0.0] * 8), ToyAgent(OracleActor(constant=0.0)),
-                            PlannerConfig(population=20, policy_samples=2, elites=2), TASK, 0)
+                            eager(population=20, policy_samples=2, elites=2), TASK, 0)
     with pytest.raises(InvalidInput, match="state"):
         planner.plan([0.0, 0.0, 0.0], [0.0])
     with pytest.raises(InvalidInput, match="pending_actions"):
@@ -228,7 +234,7 @@ def _real_planner(cfg: PlannerConfig, seed: int) -> HybridPlanner:
 
 
 def test_deterministic_for_a_seed() -> None:
-    cfg = PlannerConfig(population=64, policy_samples=8, iterations=2, horizon=4, elites=8)
+    cfg = eager(population=64, policy_samples=8, iterations=2, horizon=4, elites=8)
     state, pending = np.array([0.1, 0.5, -0.3, 1.0]), np.array([0.2, -0.2])
     a, b, c = _real_planner(cfg, 7), _real_planner(cfg, 7), _real_planner(cfg, 8)
     for _ in range(3):
@@ -239,7 +245,7 @@ def test_deterministic_for_a_seed() -> None:
 
 
 def test_warmup_leaves_no_trace() -> None:
-    cfg = PlannerConfig(population=64, policy_samples=8, iterations=2, horizon=4, elites=8)
+    cfg = eager(population=64, policy_samples=8, iterations=2, horizon=4, elites=8)
     state, pending = np.array([0.1, 0.5, -0.3, 1.0]), np.array([0.2, -0.2])
     warmed, cold = _real_planner(cfg, 4), _real_planner(cfg, 4)
     warmed.warmup(2)
@@ -249,8 +255,8 @@ def test_warmup_leaves_no_trace() -> None:
 
 
 def test_real_model_start_state_and_outputs() -> None:
-    planner = _real_planner(PlannerConfig(population=64, policy_samples=8, iterations=2,
-                                          horizon=5, elites=8), 0)
+    planner = _real_planner(eager(population=64, policy_samples=8, iterations=2,
+                                  horizon=5, elites=8), 0)
     state, pending = np.array([0.1, 0.5, -0.3, 1.0]), np.array([0.2, -0.2])
     result = planner.plan(state, pending)
     with torch.inference_mode():
@@ -265,8 +271,8 @@ def test_real_model_start_state_and_outputs() -> None:
 def test_bfloat16_autocasts_the_networks_only() -> None:
     targets = [0.0, 0.0, 0.7, 0.9, 0.6, 0.8, 0.75]
     model, actor = ClockModel(targets), OracleActor(targets)
-    cfg = PlannerConfig(population=100, policy_samples=10, iterations=2, horizon=5,
-                        elites=10, dtype="bfloat16")
+    cfg = eager(population=100, policy_samples=10, iterations=2, horizon=5,
+                elites=10, dtype="bfloat16")
     result = _plan(model, actor, cfg)
     assert actor.autocast and all(actor.autocast)
     assert not any(autocast for _, _, autocast, _ in model.calls)
@@ -279,8 +285,8 @@ def test_bfloat16_autocasts_the_networks_only() -> None:
 
 def test_set_networks_swaps_what_the_next_plan_uses() -> None:
     a_targets, b_targets = [0.8] * 10, [-0.8] * 10
-    cfg = PlannerConfig(population=100, policy_samples=10, iterations=1, horizon=5,
-                        elites=10, init_std=0.05, min_std=0.01)
+    cfg = eager(population=100, policy_samples=10, iterations=1, horizon=5,
+                elites=10, init_std=0.05, min_std=0.01)
     planner = HybridPlanner(ClockModel(a_targets), ToyAgent(OracleActor(a_targets)), cfg,
                             TASK, 0)
     state, pending = np.array([0.0, math.pi, 0.0, 0.0]), np.array([0.0])
@@ -293,8 +299,8 @@ def test_planning_threads_are_set_for_the_call_and_restored() -> None:
     model = ClockModel([0.0] * 8)
     torch.set_num_threads(1)
     planner = HybridPlanner(model, ToyAgent(OracleActor(constant=0.0)),
-                            PlannerConfig(population=20, policy_samples=2, elites=2,
-                                          threads=2), TASK, 0)
+                            eager(population=20, policy_samples=2, elites=2,
+                                  threads=2), TASK, 0)
     planner.plan([0.0] * 4, [0.0])
     assert {threads for _, _, _, threads in model.calls} == {2}
     assert torch.get_num_threads() == 1
@@ -316,3 +322,41 @@ def test_score_masks_after_the_rotor_limit_and_drops_the_bootstrap() -> None:
     alive = float(sum(gamma ** t * r[t, 0] for t in range(3)) + gamma ** 3 * 10.0)
     crossed = float(r[0, 1] + gamma * r[1, 1])      # paid for the crossing, then nothing
     assert returns.tolist() == pytest.approx([alive, crossed], rel=1e-6)
+
+
+def test_compiled_plan_matches_eager() -> None:
+    """The default path: torch.compile of the whole decision gives eager's decisions."""
+    cfg = PlannerConfig(population=64, policy_samples=8, iterations=2, horizon=5, elites=8)
+    assert cfg.torch_compile
+    compiled, eager_planner = _real_planner(cfg, 3), _real_planner(eager(**{
+        f: getattr(cfg, f) for f in ("population", "policy_samples", "iterations",
+                                     "horizon", "elites")}), 3)
+    state, pending = np.array([0.1, 0.5, -0.3, 1.0]), np.array([0.2, -0.2])
+    for _ in range(2):
+        a, b = compiled.plan(state, pending), eager_planner.plan(state, pending)
+        np.testing.assert_allclose(a.actions, b.actions, atol=1e-4)
+        np.testing.assert_allclose(a.start_state, b.start_state, atol=1e-5)
+        assert a.predicted_return == pytest.approx(b.predicted_return, rel=1e-4)
+    assert compiled.compiled and compiled.compile_error is None
+
+
+def test_a_failing_compile_falls_back_to_eager_with_the_same_plan(monkeypatch,
+                                                                   caplog) -> None:
+    def broken_kernel(*args, **kwargs):
+        raise RuntimeError("no C++ compiler found (g++)")
+
+    monkeypatch.setattr("rthcp_core.planner.compiled_kernel", lambda: broken_kernel)
+    cfg = eager(population=64, policy_samples=8, iterations=2, horizon=4, elites=8)
+    failing = _real_planner(dataclasses.replace(cfg, torch_compile=True), 5)
+    reference = _real_planner(cfg, 5)
+    state, pending = np.array([0.1, 0.5, -0.3, 1.0]), np.array([0.2, -0.2])
+    with caplog.at_level("WARNING"):
+        first = failing.plan(state, pending)
+    assert not failing.compiled and "no C++ compiler" in failing.compile_error
+    assert "planning eagerly" in caplog.text
+    # the failed attempt consumed no randomness: decisions are the eager planner's
+    np.testing.assert_array_equal(first.actions, reference.plan(state, pending).actions)
+    np.testing.assert_array_equal(failing.plan(state, pending).actions,
+                                  reference.plan(state, pending).actions)
+    with pytest.raises(InvalidInput, match="state"):     # bad input is not a compile error
+        failing.plan([np.nan] * 4, pending)

@@ -14,7 +14,7 @@ from rthcp_core.twin import make_env
 
 SMOKE = RunConfig(
     seed=0, delay_steps=1,
-    planner=PlannerConfig(population=120, policy_samples=20, elites=12),
+    planner=PlannerConfig(population=120, policy_samples=20, elites=12, torch_compile=False),
     td3=TD3Config(hidden_sizes=[64, 64], batch_size=128),
     model=ModelConfig(max_fit_steps=200),
     schedule=ScheduleConfig(total_steps=1500, learning_starts=500, model_fit_first=500,

@@ -71,8 +71,8 @@ def test_learner_skips_a_truncated_split_announces_and_resumes(graph, probe, tmp
     ckpts = tmp_path / "ckpt"
     args = (f"bag_dir:={bags}", f"checkpoint_dir:={ckpts}", *SMALL)
 
-    graph.start("planner", "delay_steps:=1", "planner.population:=50",
-                "planner.policy_samples:=5", "planner.elites:=5")
+    graph.start("planner", "delay_steps:=1", "planner.torch_compile:=false",
+                "planner.population:=50", "planner.policy_samples:=5", "planner.elites:=5")
     graph.start("learner", *args)
     assert graph.wait_log("learner", "skipping damaged bag file"), \
         graph.procs["learner"].log()[-3000:]
