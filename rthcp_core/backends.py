@@ -9,6 +9,7 @@ reconnection with backoff when the port vanishes. Every way out of it commands 0
 from __future__ import annotations
 
 import atexit
+import os
 import select
 import threading
 import time
@@ -279,6 +280,8 @@ class SerialBackend:
         self._factory = serial_factory
         self._encoders = (Encoder(c.counts_per_rev, c.rotor_sign),
                           Encoder(c.counts_per_rev, c.pendulum_sign))
+        # counts -> rad for both joints at once: the same products as Encoder.to_radians
+        self._rad_per_count = np.array([e.sign * e.rad_per_count for e in self._encoders])
         self._filter = VelocityFilter(c.period_s, c.velocity_cutoff_rad_s)
         self._clock = DeviceClock()
         self._parser = proto.StreamParser()
@@ -528,8 +531,9 @@ class SerialBackend:
             limit_s = c.stall_timeout_s if self.phase == "streaming" else c.stall_reopen_s
             wait_s = min(wait_s, max(0.0, self._last_rx + limit_s - now))
         try:
-            ready, _, _ = select.select([port.fileno()], [], [], max(0.0, wait_s))
-            data = port.read(4096) if ready else b""
+            fd = port.fileno()
+            ready, _, _ = select.select([fd], [], [], max(0.0, wait_s))
+            data = self._read_ready(port, fd) if ready else b""
         except _SERIAL_ERRORS as exc:
             self._outage(exc, time.monotonic())
             return
@@ -546,6 +550,26 @@ class SerialBackend:
         elif self.phase == "stalled" and rx_s - self._last_rx > c.stall_reopen_s:
             self._outage(f"no valid frame for {c.stall_reopen_s} s (device stalled); "
                          "reopening the port", rx_s)
+
+    @staticmethod
+    def _read_ready(port, fd: int) -> bytes:
+        """What a readable port holds. A pyserial port is read with one os.read of its
+        descriptor: its own read(n) with timeout 0 polls again around the read (two more
+        syscalls and a Timeout object per State, on the hot path)."""
+        if _serial is not None and isinstance(port, _serial.Serial) and \
+                getattr(port, "fd", None) == fd:
+            try:
+                data = os.read(fd, 4096)
+            except BlockingIOError:
+                return b""
+            except OSError as exc:
+                raise _serial.SerialException(f"read failed: {exc}") from exc
+            if not data:   # what pyserial reports for a vanished USB device
+                raise _serial.SerialException(
+                    "device reports readiness to read but returned no data "
+                    "(device disconnected or multiple access on port?)")
+            return data
+        return port.read(4096)
 
     def _stall(self, now: float) -> None:
         """Silence with nothing pending: an outage, but the port stays open (class doc)."""
@@ -663,9 +687,8 @@ class SerialBackend:
             counters["stall_recoveries"] += 1
             self._end_outage(rx_s)
         device_s = state.device_time_us * 1e-6
-        encoders = self._encoders
-        angles = np.array((encoders[0].to_radians(state.rotor_counts),
-                           encoders[1].to_radians(state.pendulum_counts)))
+        angles = np.array((state.rotor_counts, state.pendulum_counts), dtype=float)
+        angles *= self._rad_per_count
         if new_session:
             self._clock.reset()                   # a new device clock
         if new_session or self._fresh:

@@ -165,6 +165,7 @@ PAYLOAD_SIZES: dict[int, tuple[int, int]] = {
     MsgType.FAULT: (_FAULT.size, _FAULT.size + MAX_DETAIL),
 }
 STATE_FRAME_SIZE = HEADER_SIZE + _STATE.size + CRC_SIZE
+_FIELD_NAMES = {cls: tuple(f.name for f in fields(cls)) for cls in (State, Command, Config)}
 
 
 def _payload(msg: Message) -> tuple[int, bytes]:
@@ -205,17 +206,26 @@ def _text(raw: bytes, padded: bool) -> str:
     return raw.decode("ascii")
 
 
+def _unpacked(cls: type, values: tuple) -> Message:
+    """A fixed-layout message straight from struct.unpack, whose formats are exactly the
+    fields' wire ranges: nothing left to validate, so the per-field checks (most of the
+    cost of decoding a State on the host's hot path) are skipped."""
+    msg = object.__new__(cls)
+    msg.__dict__.update(zip(_FIELD_NAMES[cls], values))
+    return msg
+
+
 def decode_payload(kind: int, payload: bytes) -> Message:
     """The message of a CRC-checked frame; ValueError/InvalidInput if it cannot be one."""
     if kind == MsgType.STATE:
-        return State(*_STATE.unpack(payload))
+        return _unpacked(State, _STATE.unpack(payload))
     if kind == MsgType.COMMAND:
-        return Command(*_COMMAND.unpack(payload))
+        return _unpacked(Command, _COMMAND.unpack(payload))
     if kind == MsgType.HELLO:
         version, major, minor, patch, name = _HELLO.unpack(payload)
         return Hello(version, _text(name, padded=True), (major, minor, patch))
     if kind == MsgType.CONFIG:
-        return Config(*_CONFIG.unpack(payload))
+        return _unpacked(Config, _CONFIG.unpack(payload))
     if kind == MsgType.FAULT:
         (code,) = _FAULT.unpack(payload[:_FAULT.size])
         return Fault(code, _text(payload[_FAULT.size:], padded=False))

@@ -23,6 +23,7 @@ from __future__ import annotations
 
 import json
 import sys
+from array import array
 import threading
 import time
 
@@ -96,6 +97,9 @@ class BridgeNode(Node):
         self.jitter = TickJitter(self.period_s)
         self.work_ms = Rolling()               # wake -> joint state published
         self.rx_to_publish_ms = Rolling()      # serial: State bytes read -> published
+        self._percentiles: dict | None = None  # serial: refreshed by the tick thread
+        self._state_msg: JointState | None = None
+        self._percentiles_at = 0.0
         self._ros_minus_monotonic_ns = self._clock_offset_ns()
 
         self.state_pub = self.create_publisher(JointState, common.JOINT_STATES,
@@ -240,6 +244,10 @@ class BridgeNode(Node):
                 self._publish_event(event)
         if wake_s is not None:
             self.work_ms.add((time.monotonic() - wake_s) * 1e3)
+        if wake_s is None and sample.host_time_s - self._percentiles_at >= \
+                self.params.diagnostics_period_s:   # now, with the next State ~dt away
+            self._percentiles_at = sample.host_time_s
+            self._percentiles = self.percentiles()
 
     def _begin_reset(self) -> None:
         """Lock held. Sim: the twin restarts at rest; robot: HomingRoutine first."""
@@ -297,9 +305,17 @@ class BridgeNode(Node):
         return every > 0 and (episode + 1) % every == 0
 
     def _publish_state(self, stamp_ns: int, state, applied_v: float) -> None:
-        msg = JointState()
+        """One JointState message, refilled each tick (publish() serialises it at once):
+        its field setters validate lists element by element, which took longer than the
+        publish itself, and take a fast path for array('d')."""
+        msg = self._state_msg
+        if msg is None:
+            msg = self._state_msg = JointState()
+            msg.name = joint_state_fields(state, applied_v)[0]
         msg.header.stamp.sec, msg.header.stamp.nanosec = ns_to_stamp(stamp_ns)
-        msg.name, msg.position, msg.velocity, msg.effort = joint_state_fields(state, applied_v)
+        _, position, velocity, effort = joint_state_fields(state, applied_v)
+        msg.position, msg.velocity, msg.effort = (array("d", position), array("d", velocity),
+                                                  array("d", effort))
         self.state_pub.publish(msg)
 
     def _publish_event(self, event: EpisodeEvent) -> None:
@@ -315,16 +331,29 @@ class BridgeNode(Node):
 
     # ---------------------------------------------------------------- reporting
 
-    def values(self) -> dict:
+    def percentiles(self) -> dict:
+        """The rolling statistics: milliseconds of GIL over windows of thousands of ticks,
+        which is why the serial tick thread refreshes them in its own idle time."""
         dev = self.jitter.deviation_s
+        values = {"jitter_ms_p50": dev.percentile(50) * 1e3,
+                  "jitter_ms_p99": dev.percentile(99) * 1e3, "jitter_ms_max": dev.max() * 1e3,
+                  "tick_work_ms_p99": self.work_ms.percentile(99)}
+        if self.params.backend == "serial":
+            values["serial_rx_to_publish_ms_p50"] = self.rx_to_publish_ms.percentile(50)
+            values["serial_rx_to_publish_ms_p99"] = self.rx_to_publish_ms.percentile(99)
+            values["serial_rx_to_publish_ms_max"] = self.rx_to_publish_ms.max()
+        return values
+
+    def values(self, fresh: bool = True) -> dict:
+        """Everything /diagnostics and the SUMMARY report; ``fresh=False`` takes the
+        percentiles the tick thread computed last (serial) instead of computing them."""
         values = {"backend": self.params.backend, "ticks": self.tick, "phase": self.phase,
                   "realtime": self.realtime,
                   "episode": self.episode, "episodes_done": self.episodes_done,
                   "last_return": self.last_return,
-                  "jitter_ms_p50": dev.percentile(50) * 1e3,
-                  "jitter_ms_p99": dev.percentile(99) * 1e3, "jitter_ms_max": dev.max() * 1e3,
+                  **(self.percentiles() if fresh or self._percentiles is None
+                     else self._percentiles),
                   "overruns": self.jitter.overruns,
-                  "tick_work_ms_p99": self.work_ms.percentile(99),
                   "commands_received": self.commands_received,
                   "commands_ignored": self.commands_ignored,
                   "stale_ticks": self.stale_ticks,
@@ -347,13 +376,10 @@ class BridgeNode(Node):
         diag = self.backend.diagnostics()
         values = {f"serial_{key}": diag[key] for key in self.SERIAL_KEYS}
         values["serial_parser_errors"] = diag["parser"]["errors"]
-        values["serial_rx_to_publish_ms_p50"] = self.rx_to_publish_ms.percentile(50)
-        values["serial_rx_to_publish_ms_p99"] = self.rx_to_publish_ms.percentile(99)
-        values["serial_rx_to_publish_ms_max"] = self.rx_to_publish_ms.max()
         return values
 
     def collect(self):
-        values = self.values()
+        values = self.values(fresh=self.params.backend != "serial")
         if self.params.backend == "serial" and not values["serial_connected"]:
             return (common.Diagnostics.WARN, f"serial link {values['serial_phase']}: "
                     f"{values['serial_outage_cause'] or values['serial_last_error']}", values)

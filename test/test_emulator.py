@@ -303,9 +303,9 @@ def test_every_shutdown_path_commands_zero_volts(emulator, exit_path):
         stream(backend, 5, voltage_v=2.0)
         assert wait_until(lambda: emulator.output_voltage_v == 2.0)
 
-        def broken(size):
+        def broken(data):
             raise RuntimeError("a bug below read()")
-        backend._port.read = broken
+        backend._parser.feed = broken
         with pytest.raises(RuntimeError, match="a bug"):
             while True:
                 backend.read(0.2)

@@ -1,28 +1,38 @@
 """Serial-path speed (run: pytest -s test/benchmarks/bench_protocol.py).
 
 Prints: parser throughput in State frames/s against what 1 kHz control needs (target: at
-least 10x), encode + parse latency of one State frame, and the latency from the firmware
-emulator writing a State to SerialBackend.read() returning it over a real pty, with the
-emulator in its own process (as the firmware is on its own chip) and the host writing a
-Command back every tick. RTHCP_BENCH_TICKS sets the number of ticks (default 3000 = 60 s;
-the issue's 0-missed-ticks target is stated for 15000). The pty latency is mostly OS
-scheduling: on a busy machine compare with `chrt -f 50 pytest -s ...` (both processes
-SCHED_FIFO, as the bridge's realtime_priority parameter does).
+least 10x), encode + parse latency of one State frame, and the issue's latency target as it
+is stated: device State frame -> JointState published. The firmware emulator runs in its
+own process (as the firmware is on its own chip) and serves a real pty; the bridge node
+(rthcp_ros.bridge_node.BridgeNode, backend serial, with its executor spinning) runs in this
+process. Per tick it reports, on the one system-wide monotonic clock:
+
+    total      emulator writes the State  ->  bridge's publish() of its JointState returned
+    transport  emulator writes the State  ->  SerialBackend's read of the bytes returned
+               (the kernel's pty delivery plus this process being woken and scheduled)
+    host       bytes read                 ->  JointState published: the host's own code,
+               split into parse (frame -> Sample returned by read()), tick (safety, episode
+               bookkeeping) and publish (message and rclpy publish)
+
+RTHCP_BENCH_TICKS sets the number of ticks (default 3000 = 60 s; the issue's 0-missed-ticks
+target is stated for 15000). RTHCP_BENCH_RT=50 gives the bridge its realtime_priority (the
+shipped config/bridge.yaml uses 50); the default 0 is normal priority. The pty latency is
+mostly OS scheduling: report the machine's load (`uptime`) with every figure.
 """
 import ast
+import gc
 import os
 import signal
 import subprocess
 import sys
 import tempfile
+import threading
 import time
 from pathlib import Path
 
 import numpy as np
 
 from rthcp_core import protocol as proto
-from rthcp_core.backends import SerialBackend
-from rthcp_core.config import SerialConfig
 
 NEED_FRAMES_S = 1000   # 1 kHz control: one State per tick
 
@@ -87,56 +97,105 @@ def test_bench_parser_throughput_and_latency() -> None:
               f"p99 {np.percentile(us, 99):6.1f} us")
 
 
-def test_bench_emulator_to_serial_backend_latency() -> None:
+def _percentiles(name: str, values_ms: np.ndarray) -> str:
+    return (f"  {name:10s} p50 {np.percentile(values_ms, 50):7.3f} ms, "
+            f"p99 {np.percentile(values_ms, 99):7.3f} ms, "
+            f"p99.9 {np.percentile(values_ms, 99.9):7.3f} ms, max {values_ms.max():7.3f} ms")
+
+
+def test_bench_device_state_to_joint_state_published() -> None:
+    import rclpy
+    from rclpy.executors import SingleThreadedExecutor
+
+    from rthcp_ros.bridge_node import BridgeNode
+
     ticks = int(os.environ.get("RTHCP_BENCH_TICKS", "3000"))
+    priority = int(os.environ.get("RTHCP_BENCH_RT", "0"))
+    load_before = os.getloadavg()
     with tempfile.TemporaryDirectory(prefix="rthcp-bench-") as tmp:
         link, log = Path(tmp) / "tty", Path(tmp) / "send.log"
         emu = subprocess.Popen(
             [sys.executable, "-m", "rthcp_core.emulator", "--pty", "--link", str(link),
-             "--send-log", str(log), "--duration-s", str(ticks * 0.02 + 30)],
+             "--send-log", str(log), "--duration-s", str(ticks * 0.02 + 60)],
             stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True)
+        # seq -> (bytes read, read() returned, publish called, publish returned)
+        published: dict[int, tuple[float, float, float, float]] = {}
+        node = executor = None
         try:
             deadline = time.monotonic() + 30
             while not link.exists():
                 assert time.monotonic() < deadline and emu.poll() is None, "emulator failed"
                 time.sleep(0.05)
-            backend = SerialBackend(SerialConfig(port=str(link)))
-            received: dict[int, tuple[float, float]] = {}
-            with backend:
-                k = 0
-                while len(received) < ticks:
-                    sample = backend.read(0.2)
-                    t = time.monotonic()
-                    assert sample is not None, backend.diagnostics()
-                    received[sample.seq] = (sample.host_time_s, t)
-                    backend.write(0.5 * np.sin(0.05 * k))   # keep the watchdog fed
-                    k += 1
-                diag = backend.diagnostics()
+            rclpy.init(domain_id=200 + os.getpid() % 30, args=[
+                "bench", "--ros-args", "-p", "backend:=serial", "-p", f"serial.port:={link}",
+                "-p", f"realtime_priority:={priority}", "-p", "task.episode_steps:=100000"])
+            node = BridgeNode()
+            gc.freeze()   # as common.run_node does once the node is built
+            backend_read, publish_state = node.backend.read, node._publish_state
+            last = []
+
+            def read(timeout_s):
+                sample = backend_read(timeout_s)
+                if sample is not None:
+                    last[:] = [sample, time.monotonic()]
+                return sample
+
+            def publish(*args):
+                called = time.monotonic()
+                publish_state(*args)
+                done = time.monotonic()
+                if last:              # (the first tick may have been read unwrapped)
+                    published[last[0].seq] = (last[0].host_time_s, last[1], called, done)
+
+            node.backend.read, node._publish_state = read, publish
+            executor = SingleThreadedExecutor()
+            executor.add_node(node)
+            spinner = threading.Thread(target=executor.spin, daemon=True)
+            spinner.start()
+            deadline = time.monotonic() + ticks * 0.02 * 1.5 + 30
+            while len(published) < ticks:
+                assert time.monotonic() < deadline, node.values()
+                time.sleep(0.2)
+            diag = node.backend.diagnostics()
+            values = node.values()
         finally:
+            if node is not None:
+                node._stop.set()
+                node._thread.join(2.0)
+                node.backend.close()
+                if executor is not None:
+                    executor.shutdown(timeout_sec=1.0)
+                node.destroy_node()
+            rclpy.try_shutdown()
             emu.send_signal(signal.SIGINT)
             out, _ = emu.communicate(timeout=30)
         sent = {int(a): float(b) for a, b in
                 (line.split() for line in log.read_text().splitlines())}
+    load_after = os.getloadavg()
     stats_line = [line for line in out.splitlines() if "stopped;" in line]
     stats = ast.literal_eval(stats_line[-1].split("stopped; ", 1)[1]) if stats_line else {}
-    seqs = np.array(sorted(received))
-    latency_ms = np.array([(t - sent[seq]) * 1e3 for seq, (_, t) in received.items()])
-    transport_ms = np.array([(rx - sent[seq]) * 1e3 for seq, (rx, _) in received.items()])
-    host_ms = np.array([(t - rx) * 1e3 for rx, t in received.values()])
+    seqs = np.array(sorted(published))
+    times = np.array([(sent[q],) + published[q] for q in seqs]) * 1e3
+    total = times[:, 4] - times[:, 0]
+    transport = times[:, 1] - times[:, 0]
+    host = times[:, 4] - times[:, 1]
     missed = int(seqs[-1] - seqs[0] + 1 - len(seqs))
-    print(f"\nemulator (own process) -> pty -> SerialBackend.read(), {len(latency_ms)} ticks "
-          f"at 50 Hz:")
-    print(f"  latency p50 {np.percentile(latency_ms, 50):.3f} ms, "
-          f"p99 {np.percentile(latency_ms, 99):.3f} ms, "
-          f"p99.9 {np.percentile(latency_ms, 99.9):.3f} ms, max {latency_ms.max():.3f} ms")
-    for name, values in (("  of which pty transport", transport_ms),
-                         ("  of which host parse+map", host_ms)):
-        print(f"{name}: p50 {np.percentile(values, 50):.3f} ms, "
-              f"p99 {np.percentile(values, 99):.3f} ms")
-    worst = sorted(received, key=lambda q: received[q][1] - sent[q])[-5:]
+    print(f"\ndevice State (emulator process) -> pty -> bridge JointState published, "
+          f"{len(seqs)} ticks at 50 Hz, realtime_priority {priority} "
+          f"(granted: {values['realtime']}); load 1-min {load_before[0]:.2f} before, "
+          f"{load_after[0]:.2f} after:")
+    print(_percentiles("total", total))
+    print(_percentiles("transport", transport))
+    print(_percentiles("host", host))
+    for name, (a, b) in (("parse", (1, 2)), ("tick", (2, 3)), ("publish", (3, 4))):
+        print("  " + _percentiles(name, times[:, b] - times[:, a]))
+    worst = seqs[np.argsort(total)[-5:]]
     print(f"  worst ticks (index from the first): {[int(q - seqs[0]) for q in worst]}")
-    print(f"  missed ticks: {missed} (backend seq_gaps {diag['seq_gaps']}, "
-          f"missed_ticks {diag['missed_ticks']}), parser errors {diag['parser']['errors']}, "
-          f"outages {diag['outages']}; emulator overruns {stats.get('overruns', 0)}, "
-          f"states sent {stats.get('states_sent', 0)}")
-    assert missed == 0 or missed == diag["missed_ticks"]
+    print(f"  missed ticks: {missed} (backend seq_gaps {diag['seq_gaps']}, missed_ticks "
+          f"{diag['missed_ticks']}, outage_missed_ticks "
+          f"{diag.get('outage_missed_ticks', 'n/a')}), "
+          f"parser errors {diag['parser']['errors']}, outages {diag['outages']} (stalls "
+          f"{diag.get('stalls', 'n/a')}, reconnects {diag['reconnects']}); emulator overruns "
+          f"{stats.get('overruns', 0)}, states sent {stats.get('states_sent', 0)}")
+    # the backend's own count agrees with what the benchmark saw (outages included)
+    assert missed == diag["missed_ticks"], (missed, diag)
