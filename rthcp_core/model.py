@@ -23,7 +23,7 @@ import torch
 from torch import Tensor, nn
 
 from rthcp_core.config import FurutaParams, ModelConfig, TaskConfig
-from rthcp_core.physics import prior_step
+from rthcp_core.physics import coefficients, prior_step
 from rthcp_core.task import FEATURE_DIM, features
 from rthcp_core.validation import InvalidInput, require_finite
 
@@ -92,8 +92,14 @@ class HybridModel(DynamicsModel):
 
     has_prior = True
 
+    def __init__(self, model_cfg: ModelConfig, params: FurutaParams, task: TaskConfig):
+        super().__init__(model_cfg, params, task)
+        # folded once (float32 0-dim tensors): the planner calls ``step`` 17 times a plan
+        self.coefficients = coefficients(params, torch.zeros(()))
+
     def base(self, state: Tensor, voltage_v: Tensor) -> Tensor:
-        return prior_step(state, voltage_v, self.params, self.period_s, self.prior_substeps)
+        return prior_step(state, voltage_v, self.coefficients, self.period_s,
+                          self.prior_substeps)
 
 
 class MLPModel(DynamicsModel):

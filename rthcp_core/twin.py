@@ -28,7 +28,7 @@ import numpy as np
 
 from rthcp_core import task as task_fn
 from rthcp_core.config import FurutaParams, RunConfig, TaskConfig, TwinConfig
-from rthcp_core.physics import accelerations, motor_torque, rk4_step
+from rthcp_core.physics import accelerations, coefficients, motor_torque, rk4_step
 from rthcp_core.sensing import Encoder, VelocityFilter
 from rthcp_core.validation import InvalidInput, require_finite
 
@@ -126,7 +126,8 @@ class FurutaTwinEnv(gymnasium.Env):
 
     def _integrate(self, command_v: float) -> None:
         """One control period of the true dynamics, holding the command (zero-order hold)."""
-        tw, p, h = self.twin, self.true_params, self.substep_s
+        tw, h = self.twin, self.substep_s
+        p = coefficients(self.true_params)
         keep = self._lag_keep
         theta, alpha, theta_dot, alpha_dot = self._state
         voltage_v = self._voltage_v
