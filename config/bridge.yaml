@@ -21,3 +21,5 @@ bridge:
       command_timeout_ticks: 2  # no command for more than 2 ticks: 0 V
     serial:
       port: /dev/ttyACM0      # backend: serial only
+      stall_timeout_s: 0.5    # no valid frame for this long (nothing waiting to be read): an outage, port kept open
+      stall_reopen_s: 2.0     # silent this long: reopen the port (an unplug is an I/O error, seen at once)
