@@ -439,7 +439,35 @@ class SerialBackend:
         with self._io_lock:
             if self._port is None:
                 raise ConnectionError("the port was closed meanwhile")  # an OSError
-            self._port.write(proto.encode(msg))
+            self._write_port(self._port, proto.encode(msg))
+
+    def _write_port(self, port, data: bytes) -> None:
+        """Write all of ``data``; a timeout only after write_timeout_s of actual waiting.
+
+        pyserial's write(), with a write timeout, checks the clock right after os.write has
+        taken the bytes: a host descheduled for longer than the timeout just then (it
+        happens under load) got SerialTimeoutException for a write that went out, and an
+        outage with a reconnect. Its descriptor is non-blocking, so the bytes go with
+        os.write and a full output buffer is waited on with select.
+        """
+        fd = getattr(port, "fd", None)
+        if _serial is None or not isinstance(port, _serial.Serial) or not isinstance(fd, int):
+            port.write(data)
+            return
+        view = memoryview(data)
+        while view:
+            try:
+                view = view[os.write(fd, view):]
+                continue
+            except BlockingIOError:
+                pass
+            except OSError as exc:
+                raise _serial.SerialException(f"write failed: {exc}") from exc
+            _, ready, _ = select.select([], [fd], [], self.config.write_timeout_s)
+            if not ready:
+                raise _serial.SerialTimeoutException(
+                    f"write blocked for {self.config.write_timeout_s} s (the device is not "
+                    "taking bytes)")
 
     def _zero_quietly(self) -> None:
         if self._port is not None and self.phase == "streaming":

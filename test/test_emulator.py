@@ -335,3 +335,33 @@ def test_cli_prints_the_pty_path_and_refuses_without_pty(capsys):
     assert "open /" in out and "protocol v1" in out
     assert main([]) == 2
     assert "--pty" in capsys.readouterr().err
+
+
+def test_a_host_descheduled_during_a_write_does_not_make_it_an_outage(emulator, monkeypatch):
+    import serial.serialutil
+    # pyserial's write() looks at the clock right after os.write: as if 50 ms had passed
+    monkeypatch.setattr(serial.serialutil.Timeout, "expired", lambda self: True)
+    with backend_for(emulator) as backend:
+        samples = stream(backend, 10, voltage_v=1.0)
+        diag = backend.diagnostics()
+    assert diag["outages"] == 0 and diag["commands"] == 10
+    assert samples[-1].applied_voltage_v == 1.0
+
+
+def test_a_device_that_stops_taking_bytes_is_a_write_timeout():
+    import os
+    import tty
+
+    import serial
+    master, slave = os.openpty()
+    tty.setraw(slave)
+    port = serial.Serial(os.ttyname(slave), timeout=0, write_timeout=0.05)
+    backend = SerialBackend(SerialConfig(write_timeout_s=0.05))
+    try:
+        with pytest.raises(serial.SerialTimeoutException, match="not taking bytes"):
+            for _ in range(10_000):                 # nobody reads the other end: it fills up
+                backend._write_port(port, bytes(1024))
+    finally:
+        port.close()
+        os.close(master)
+        os.close(slave)

@@ -197,5 +197,7 @@ def test_bench_device_state_to_joint_state_published() -> None:
           f"parser errors {diag['parser']['errors']}, outages {diag['outages']} (stalls "
           f"{diag.get('stalls', 'n/a')}, reconnects {diag['reconnects']}); emulator overruns "
           f"{stats.get('overruns', 0)}, states sent {stats.get('states_sent', 0)}")
+    if diag["outages"]:
+        print(f"  outage cause: {diag['outage_cause']!r}; last error: {diag['last_error']!r}")
     # the backend's own count agrees with what the benchmark saw (outages included)
     assert missed == diag["missed_ticks"], (missed, diag)
