@@ -568,8 +568,12 @@ class SerialBackend:
         rx_s = time.monotonic()
         if data:
             before = self._parser.stats.frames
-            for msg in self._parser.feed(data):
-                self._handle(msg, rx_s)
+            try:
+                for msg in self._parser.feed(data):
+                    self._handle(msg, rx_s)        # may answer (Config, Hello) on the port
+            except _SERIAL_ERRORS as exc:
+                self._outage(exc, time.monotonic())
+                return
             if self._parser.stats.frames > before:
                 self._last_rx = rx_s
                 return

@@ -252,6 +252,7 @@ class BridgeNode(Node):
     def _begin_reset(self) -> None:
         """Lock held. Sim: the twin restarts at rest; robot: HomingRoutine first."""
         self._reset_requested = False
+        self._ros_minus_monotonic_ns = self._clock_offset_ns()   # follows NTP between episodes
         self.safety.clear_command()
         self.backend.write(0.0)
         self._written_v = 0.0
