@@ -15,9 +15,11 @@ moment they happened to arrive. On a tick that keeps the voltage the device alre
 the joint state is published before that keep-alive write goes out; a changed voltage (a
 trip, a timeout) is written first. /diagnostics carries the serial link's counters
 (``serial_*``: sequence gaps, missed ticks, outages) and ``serial_rx_to_publish_ms_*``,
-the host's part of the serial path (State bytes read -> joint state published). Episodes: published on /rthcp/episode;
-one ends on a safety trip, the task's termination, its step limit or a /furuta/reset call;
-the next starts after the reset (the twin restarts at rest; the robot runs HomingRoutine).
+the host's part of the serial path (State bytes read -> joint state published).
+
+Episodes: published on /rthcp/episode; one ends on a safety trip, the task's termination,
+its step limit or a /furuta/reset call; the next starts after the reset (the twin restarts
+at rest; the robot runs HomingRoutine).
 """
 from __future__ import annotations
 
