@@ -37,6 +37,21 @@ def backend_for(emu, **overrides) -> SerialBackend:
     return SerialBackend(SerialConfig(port=emu.port, **overrides), max_voltage_v=4.0)
 
 
+def read_through_outage(backend, n, voltage_v=0.0, timeout_s=3.0):
+    """Poll, commanding ``voltage_v`` after every read, until ``n`` States arrive; returns
+    them and the number of empty reads."""
+    samples, nones = [], 0
+    deadline = time.monotonic() + timeout_s
+    while len(samples) < n and time.monotonic() < deadline:
+        sample = backend.read(0.05)
+        if sample is None:
+            nones += 1
+        else:
+            samples.append(sample)
+        backend.write(voltage_v)
+    return samples, nones
+
+
 def stream(backend, n, voltage_v=None, timeout_s=0.2):
     """Read n samples, writing ``voltage_v`` after each (None: write nothing)."""
     samples = []
@@ -105,15 +120,7 @@ def test_unplug_and_replug_is_recovered_and_reported(emulator):
     with backend_for(emulator, reconnect_backoff_s=0.02, reconnect_backoff_max_s=0.1) as backend:
         before = stream(backend, 5, voltage_v=0.0)
         emulator.disconnect(0.3)
-        nones, after = 0, []
-        deadline = time.monotonic() + 3.0
-        while len(after) < 5 and time.monotonic() < deadline:
-            sample = backend.read(0.05)
-            if sample is None:
-                nones += 1
-            else:
-                after.append(sample)
-            backend.write(0.0)
+        after, nones = read_through_outage(backend, 5)
         diag = backend.diagnostics()
     assert len(after) == 5 and nones >= 3
     assert after[0].seq > before[-1].seq + 10            # the device kept ticking meanwhile
@@ -130,13 +137,7 @@ def test_a_board_rebooted_by_the_unplug_starts_a_new_stream(emulator):
     with backend_for(emulator, reconnect_backoff_s=0.02, reconnect_backoff_max_s=0.1) as backend:
         before = stream(backend, 5, voltage_v=0.0)
         emulator.disconnect(0.3, reboot=True)
-        after = []
-        deadline = time.monotonic() + 3.0
-        while len(after) < 5 and time.monotonic() < deadline:
-            sample = backend.read(0.05)
-            if sample is not None:
-                after.append(sample)
-            backend.write(0.0)
+        after, _ = read_through_outage(backend, 5)
         diag = backend.diagnostics()
     assert len(after) == 5 and emulator.stats["reboots"] == 1
     assert after[0].seq < before[-1].seq and after[0].device_time_s < before[-1].device_time_s
@@ -148,13 +149,7 @@ def test_a_firmware_reset_behind_an_open_port_is_configured_again(emulator):
     with backend_for(emulator) as backend:
         stream(backend, 5, voltage_v=0.5)
         emulator.reboot()
-        after = []
-        deadline = time.monotonic() + 3.0
-        while len(after) < 5 and time.monotonic() < deadline:
-            sample = backend.read(0.05)
-            if sample is not None:
-                after.append(sample)
-                backend.write(0.5)
+        after, _ = read_through_outage(backend, 5, voltage_v=0.5)
         diag = backend.diagnostics()
     assert len(after) == 5 and diag["device_restarts"] == 1 and diag["outages"] == 0
     assert diag["missed_ticks"] == after[0].seq and emulator.stats["configs"] == 2
@@ -193,15 +188,7 @@ def test_a_short_stall_is_an_outage_on_the_open_port_and_no_tick_is_discarded(em
     with backend_for(emulator, stall_timeout_s=0.1, stall_reopen_s=2.0) as backend:
         before = stream(backend, 3, voltage_v=0.0)
         emulator.stall(0.35)
-        after, nones = [], 0
-        deadline = time.monotonic() + 3.0
-        while len(after) < 3 and time.monotonic() < deadline:
-            sample = backend.read(0.05)
-            if sample is None:
-                nones += 1
-            else:
-                after.append(sample)
-            backend.write(0.0)
+        after, nones = read_through_outage(backend, 3)
         diag = backend.diagnostics()
     assert len(after) == 3 and nones >= 2
     assert diag["outages"] == 1 and diag["stalls"] == 1 and diag["stall_recoveries"] == 1
