@@ -23,10 +23,10 @@ work is arranged by op count:
   trajectory, not once per step; no host sync inside the loops;
 * the whole decision after the random draws (``_cem``) is one pure function of tensors,
   so ``cfg.torch_compile`` (the default) hands it to ``torch.compile`` unchanged. Inductor
-  fuses the model's element-wise ops, which halves a plan (22 -> 11 ms at the paper's
-  settings); compiling needs a C++ compiler and takes about a minute the first time (seconds
-  from Inductor's cache), paid in ``warmup``. Where it fails the planner says why, once, and
-  plans eagerly: same decisions, twice the time.
+  fuses the model's element-wise ops, which almost halves a plan (18 -> 10.5 ms at the
+  paper's settings); compiling needs a C++ compiler and takes about a minute the first time
+  (seconds from Inductor's cache), paid in ``warmup``. Where it fails the planner says why,
+  once, and plans eagerly: same decisions, almost twice the time.
 
 What is returned is the best sequence scored, not the weighted mean: it is a trajectory the
 model actually evaluated, so its predicted return is known, and the mean of a multi-modal
