@@ -20,11 +20,19 @@ def learning_curve(rows: list[dict], path: Path, title: str, threshold: float = 
         std = np.array([r["eval_return_std"] for r in series])
         ax.plot(steps, mean, marker="o", label=label)
         ax.fill_between(steps, mean - std, mean + std, alpha=0.2)
+    return save_returns_plot(fig, ax, path, threshold, "environment steps", "evaluation return",
+                             legend_loc="lower right")
+
+
+def save_returns_plot(fig, ax, path: Path, threshold: float, xlabel: str, ylabel: str,
+                      legend_loc: str) -> Path:
+    """The frame every returns-vs-experience plot shares: the success threshold, returns on
+    0..510 (an episode pays at most 500), legend and grid; then saved and closed."""
     ax.axhline(threshold, color="grey", linestyle="--", linewidth=1, label=f"return {threshold:g}")
-    ax.set_xlabel("environment steps")
-    ax.set_ylabel("evaluation return")
+    ax.set_xlabel(xlabel)
+    ax.set_ylabel(ylabel)
     ax.set_ylim(0, 510)
-    ax.legend(loc="lower right", fontsize=8)
+    ax.legend(loc=legend_loc, fontsize=8)
     ax.grid(alpha=0.3)
     fig.tight_layout()
     fig.savefig(path, dpi=120)

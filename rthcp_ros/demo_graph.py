@@ -262,9 +262,7 @@ def plot_learning_curve(rows: list[dict[str, Any]], path: Path, threshold: float
     Not rthcp_core.plots.learning_curve: that one plots evaluation means with their spread,
     while the live graph has one return per episode, training and evaluation ones.
     """
-    import matplotlib
-    matplotlib.use("Agg")
-    import matplotlib.pyplot as plt
+    from rthcp_core.plots import plt, save_returns_plot
 
     fig, ax = plt.subplots(figsize=(6, 3.6))
     for evaluation, label, style in ((False, "training episodes", "."),
@@ -273,20 +271,11 @@ def plot_learning_curve(rows: list[dict[str, Any]], path: Path, threshold: float
         if points:
             steps, returns = zip(*points)
             ax.plot(steps, returns, style, label=label, alpha=0.6 if not evaluation else 1.0)
-    ax.axhline(threshold, color="grey", linestyle="--", linewidth=1,
-               label=f"return {threshold:g}")
     if not rows:
         ax.text(0.5, 0.5, "no episode learned yet", transform=ax.transAxes, ha="center")
-    ax.set_xlabel("real transitions learned (50 Hz ticks)")
-    ax.set_ylabel("episode return")
-    ax.set_ylim(0, 510)
     ax.set_title("rthcp live graph on the twin", fontsize=10)
-    ax.legend(loc="upper left", fontsize=8)
-    ax.grid(alpha=0.3)
-    fig.tight_layout()
-    fig.savefig(path, dpi=120)
-    plt.close(fig)
-    return path
+    return save_returns_plot(fig, ax, path, threshold, "real transitions learned (50 Hz ticks)",
+                             "episode return", legend_loc="upper left")
 
 
 def validate_domain_id(value: int) -> int:
