@@ -99,12 +99,10 @@ def test_bridge_serial_end_to_end(graph, probe):
                                                                           "serial_seq_gaps")
 
         # unplugged for 0.6 s: an outage, reported while it lasts and counted once recovered
-        outage_seen = threading.Event()
         ticks_before = probe.diag("bridge", "ticks")
         emulator.disconnect(0.6)
-        assert probe.wait_for(lambda: probe.diag("bridge", "serial_connected") == "false"
-                              and outage_seen.set() is None, 5, graph), \
-            probe.diagnostics.get("bridge")
+        assert probe.wait_for(lambda: probe.diag("bridge", "serial_connected") == "false",
+                              5, graph), probe.diagnostics.get("bridge")
         assert probe.wait_for(lambda: probe.diag("bridge", "serial_reconnects") == 1
                               and probe.diag("bridge", "ticks") > ticks_before + 10, 10, graph), \
             probe.diagnostics.get("bridge")
