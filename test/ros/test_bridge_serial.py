@@ -74,7 +74,9 @@ def test_bridge_serial_end_to_end(graph, probe):
 
         # one joint state per device tick, stamped with the device's clock: the stamps step
         # exactly as the device time does (up to DeviceClock's 200 ppm drift allowance and
-        # the rare step down when a less delayed State arrives), not as arrivals jitter
+        # the rare step down when a less delayed State arrives), not as arrivals jitter. The
+        # allowance scales with each step of device time, which is longer than 20 ms when the
+        # emulator's thread was descheduled (as on a loaded CI machine)
         window = 40
         snapshot = list(received)
         log = dict(emulator.state_log)
@@ -84,7 +86,8 @@ def test_bridge_serial_end_to_end(graph, probe):
         device_ns = np.array([log[s].device_time_us * 1000 for s in seqs], dtype=np.int64)
         stamps = np.array([r[0] for r in snapshot[-window:]], dtype=np.int64)
         excess_ns = np.diff(stamps) - np.diff(device_ns)
-        assert excess_ns.max() <= 5_000, excess_ns               # never later than allowed
+        allowed_ns = 200e-6 * np.diff(device_ns) + 100          # + truncation to whole ns
+        assert np.all(excess_ns <= allowed_ns), (excess_ns, np.diff(device_ns))
         assert np.median(np.abs(excess_ns)) <= 5_000, excess_ns
         assert abs(np.median(np.diff(device_ns)) - 20_000_000) < 1_000_000   # 50 Hz device
         assert all(log[s].applied_voltage_mv == 1000 * VOLTS for s in seqs[1:])
@@ -124,5 +127,6 @@ def test_bridge_serial_end_to_end(graph, probe):
     finally:
         emulator.stop()
     assert summary["serial_missed_ticks"] >= summary["serial_outage_missed_ticks"] >= 20
-    assert summary["ticks"] == summary["serial_states"], summary    # each tick published once
+    # each State received is published once, except those still queued when the node stopped
+    assert summary["ticks"] + summary["serial_pending"] == summary["serial_states"], summary
     assert summary["serial_states"] > 100 and summary["safety_tripped"] == "none", summary
