@@ -30,6 +30,7 @@ def probe(domain_id):
 def fast_planner() -> tuple[str, ...]:
     """Planner parameters small enough to keep up on a loaded 2-core CI machine (eager:
     compiling in every node process would cost a minute each)."""
-    return ("planner.torch_compile:=false", "planner.population:=64", "planner.policy_samples:=8", "planner.elites:=8",
+    return ("planner.torch_compile:=false", "planner.population:=64",
+            "planner.policy_samples:=8", "planner.elites:=8",
             "planner.iterations:=2", "planner.horizon:=10", "calibration_plans:=20",
             "calibration_margin:=2.0")
