@@ -127,7 +127,9 @@ def _rollout_with_policy(start: torch.Tensor, cem_actions: torch.Tensor,
     state = start.expand(n_pi + cem_actions.shape[1], 4)
     states, actions = [], []
     for t in range(horizon):
-        a_pi = (_policy(nets, state[:n_pi]) + policy_noise[t]).clamp_(-1.0, 1.0)
+        # at t = 0 every row is the start state: pi once, not n_pi times (0.08 vs 0.26 ms)
+        a_pi = (_policy(nets, start.reshape(1, 4) if t == 0 else state[:n_pi])
+                + policy_noise[t]).clamp_(-1.0, 1.0)
         action = torch.cat((a_pi, cem_actions[t]))
         state = model.step(state, action)
         states.append(state)
