@@ -237,7 +237,8 @@ except ImportError:  # pragma: no cover
 COUNTERS = ("states", "commands", "writes_dropped", "seq_gaps", "missed_ticks",
             "outage_missed_ticks", "seq_resets", "duplicate_states", "watchdog_states",
             "outages", "stalls", "stall_recoveries", "reconnect_attempts", "reconnects",
-            "device_restarts", "states_before_handshake", "unexpected_messages")
+            "device_restarts", "states_before_handshake", "unexpected_messages",
+            "polled_reads")
 _RETRANSMIT_S = 0.1       # resend an unanswered Hello/Config this often during a handshake
 _LIVE: "weakref.WeakSet[SerialBackend]" = weakref.WeakSet()
 
@@ -295,6 +296,7 @@ class SerialBackend:
         self._last_seq: int | None = None     # kept across outages for missed_ticks
         self._last_device_us = 0
         self._last_rx = 0.0
+        self._state_due_s: float | None = None   # when the next State should arrive
         self._phase_deadline = 0.0
         self._last_sent = 0.0
         self._next_attempt = 0.0
@@ -554,10 +556,20 @@ class SerialBackend:
         port = self._port     # write() in another thread may drop it on an I/O error
         if port is None:
             return
+        polling = False
         if self.phase in ("streaming", "stalled"):
             # wake up in time to notice silence, but judge it only after a read found nothing
             limit_s = c.stall_timeout_s if self.phase == "streaming" else c.stall_reopen_s
             wait_s = min(wait_s, max(0.0, self._last_rx + limit_s - now))
+            due_s = self._state_due_s
+            if c.spin_before_state_s and self.phase == "streaming" and due_s is not None:
+                # a CPU that slept in select must first wake up (a halted virtual CPU takes
+                # long); within spin_before_state_s of the State's due time the thread
+                # polls instead, and blocks again if the State is that late
+                if now < due_s - c.spin_before_state_s:
+                    wait_s = min(wait_s, due_s - c.spin_before_state_s - now)
+                elif now < due_s + c.spin_before_state_s:
+                    wait_s, polling = 0.0, True
         try:
             fd = port.fileno()
             ready, _, _ = select.select([fd], [], [], max(0.0, wait_s))
@@ -567,6 +579,7 @@ class SerialBackend:
             return
         rx_s = time.monotonic()
         if data:
+            self.counters["polled_reads"] += polling
             before = self._parser.stats.frames
             try:
                 for msg in self._parser.feed(data):
@@ -734,8 +747,10 @@ class SerialBackend:
         self._last_device_us = state.device_time_us
         if state.flags & proto.StatusFlag.WATCHDOG:
             counters["watchdog_states"] += 1
-        self._queue.append(Sample(state.seq, device_s, rx_s, self._clock.map(device_s, rx_s),
-                                  angles, velocities,
+        stamp_s = self._clock.map(device_s, rx_s)
+        # the least-delayed arrival one device period on (the clock tracks the fastest path)
+        self._state_due_s = stamp_s + self.config.period_s
+        self._queue.append(Sample(state.seq, device_s, rx_s, stamp_s, angles, velocities,
                                   proto.mv_to_volts(state.applied_voltage_mv), state.flags))
 
 

@@ -305,6 +305,8 @@ class SerialConfig:
     watchdog_ms: int = 100                   # firmware: no command for this long -> 0 V
     period_s: float = 0.02                   # the device tick (velocity filter step)
     velocity_cutoff_rad_s: float = 50.0      # the robot's velocity filter (as TwinConfig)
+    spin_before_state_s: float = 0.0         # poll (busy) this long before a State is due
+    #                                          and after; 0 = block in select throughout
 
     def __post_init__(self) -> None:
         _require(isinstance(self.port, str) and self.port != "", "SerialConfig.port",
@@ -312,7 +314,10 @@ class SerialConfig:
         _positive(self, "baud", "write_timeout_s", "handshake_timeout_s", "stall_timeout_s",
                   "stall_reopen_s", "reconnect_backoff_s", "reconnect_backoff_max_s",
                   "counts_per_rev", "watchdog_ms", "period_s")
-        _non_negative(self, "velocity_cutoff_rad_s")
+        _non_negative(self, "velocity_cutoff_rad_s", "spin_before_state_s")
+        _require(self.spin_before_state_s < 0.5 * self.period_s,
+                 "SerialConfig.spin_before_state_s", self.spin_before_state_s,
+                 f"must be < half the device period ({0.5 * self.period_s} s)")
         for name in ("rotor_sign", "pendulum_sign"):
             _require(getattr(self, name) in (1, -1), f"SerialConfig.{name}",
                      getattr(self, name), "must be 1 or -1")

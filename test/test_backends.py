@@ -138,6 +138,8 @@ def test_serial_backend_refuses_bad_arguments():
         SerialBackend().read(0.0)
     with pytest.raises(InvalidInput, match="voltage_v"):
         SerialBackend().write(math.nan)
+    with pytest.raises(ValueError, match="spin_before_state_s.*half the device period"):
+        SerialConfig(spin_before_state_s=0.015)
 
 
 # --------------------------------------------------------------------------- serial, scripted

@@ -88,6 +88,20 @@ def test_handshake_then_a_50_hz_stream_of_consecutive_states(emulator):
     assert backend.diagnostics()["parser"]["errors"] == 0
 
 
+def test_polling_before_a_state_is_due_reads_the_same_stream(emulator):
+    """spin_before_state_s: the host polls around each State's due time instead of
+    sleeping in select; the stream it reads is the same, and reads happen while polling."""
+    with backend_for(emulator, spin_before_state_s=0.004) as backend:
+        samples = stream(backend, 40, voltage_v=0.0)
+        diag = backend.diagnostics()
+    seqs = [s.seq for s in samples]
+    assert seqs == list(range(seqs[0], seqs[0] + 40)) and diag["missed_ticks"] == 0
+    assert diag["polled_reads"] > 0, diag
+    with backend_for(emulator) as backend:                       # off by default
+        stream(backend, 5)
+        assert backend.diagnostics()["polled_reads"] == 0
+
+
 def test_commands_are_applied_and_the_voltage_is_echoed(emulator):
     with backend_for(emulator) as backend:
         samples = stream(backend, 30, voltage_v=-1.5)

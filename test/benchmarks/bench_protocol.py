@@ -16,7 +16,8 @@ process. Per tick it reports, on the one system-wide monotonic clock:
 
 RTHCP_BENCH_TICKS sets the number of ticks (default 3000 = 60 s; the issue's 0-missed-ticks
 target is stated for 15000). RTHCP_BENCH_RT=50 gives the bridge its realtime_priority (the
-shipped config/bridge.yaml uses 50); the default 0 is normal priority. The pty latency is
+shipped config/bridge.yaml uses 50); the default 0 is normal priority. RTHCP_BENCH_SPIN_S
+sets serial.spin_before_state_s (default 0: the bridge blocks in select). The pty latency is
 mostly OS scheduling: report the machine's load (`uptime`) with every figure.
 """
 import ast
@@ -111,6 +112,7 @@ def test_bench_device_state_to_joint_state_published() -> None:
 
     ticks = int(os.environ.get("RTHCP_BENCH_TICKS", "3000"))
     priority = int(os.environ.get("RTHCP_BENCH_RT", "0"))
+    spin_s = float(os.environ.get("RTHCP_BENCH_SPIN_S", "0"))
     load_before = os.getloadavg()
     with tempfile.TemporaryDirectory(prefix="rthcp-bench-") as tmp:
         link, log = Path(tmp) / "tty", Path(tmp) / "send.log"
@@ -128,7 +130,8 @@ def test_bench_device_state_to_joint_state_published() -> None:
                 time.sleep(0.05)
             rclpy.init(domain_id=200 + os.getpid() % 30, args=[
                 "bench", "--ros-args", "-p", "backend:=serial", "-p", f"serial.port:={link}",
-                "-p", f"realtime_priority:={priority}", "-p", "task.episode_steps:=100000"])
+                "-p", f"realtime_priority:={priority}", "-p", "task.episode_steps:=100000",
+                "-p", f"serial.spin_before_state_s:={spin_s}"])
             node = BridgeNode()
             gc.freeze()   # as common.run_node does once the node is built
             backend_read, publish_state = node.backend.read, node._publish_state
@@ -181,7 +184,8 @@ def test_bench_device_state_to_joint_state_published() -> None:
     host = times[:, 4] - times[:, 1]
     missed = int(seqs[-1] - seqs[0] + 1 - len(seqs))
     print(f"\ndevice State (emulator process) -> pty -> bridge JointState published, "
-          f"{len(seqs)} ticks at 50 Hz, realtime_priority {priority} "
+          f"{len(seqs)} ticks at 50 Hz, realtime_priority {priority}, spin_before_state_s "
+          f"{spin_s} ({diag['polled_reads']} reads while polling) "
           f"(granted: {values['realtime']}); load 1-min {load_before[0]:.2f} before, "
           f"{load_after[0]:.2f} after:")
     print(_percentiles("total", total))
