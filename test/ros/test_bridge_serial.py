@@ -130,3 +130,4 @@ def test_bridge_serial_end_to_end(graph, probe):
     # each State received is published once, except those still queued when the node stopped
     assert summary["ticks"] + summary["serial_pending"] == summary["serial_states"], summary
     assert summary["serial_states"] > 100 and summary["safety_tripped"] == "none", summary
+    assert summary["serial_polled_reads"] > 0, summary   # config/bridge.yaml polls 1 ms
