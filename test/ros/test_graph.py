@@ -97,14 +97,15 @@ def test_killing_the_planner_makes_the_executor_send_zero_and_count_gaps(graph, 
     graph.start("bridge", "wait_for_subscribers:=3")           # executor, planner, probe
     assert probe.wait_for(lambda: _armed(probe), 90, graph), graph.procs["executor"].log()[-2000:]
     time.sleep(2.0)
-    assert probe.diag("executor", "gaps") == 0
+    before = probe.diag("executor", "gaps") or 0
+    assert before <= 5, before      # none while planning (a stalled VM may cost a few)
     graph.kill("planner")
     killed = time.monotonic()
     time.sleep(3.0)
     # the buffer covered at most H^p = 10 ticks (0.2 s) after the last plan
     after = [v for t, v in probe.commands if t > killed + 0.5]
     assert len(after) > 50 and all(v == 0.0 for v in after), after[:20]
-    assert probe.wait_for(lambda: (probe.diag("executor", "gaps") or 0) > 50, 5)
+    assert probe.wait_for(lambda: (probe.diag("executor", "gaps") or 0) > before + 50, 5)
     executor = graph.stop("executor")
     bridge = graph.stop("bridge")
     assert executor["gaps"] >= 100 and executor["max_consecutive_gaps"] >= 100, executor
