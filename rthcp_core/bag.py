@@ -16,6 +16,7 @@ import json
 import math
 import os
 import re
+import struct
 import threading
 import time
 from dataclasses import dataclass
@@ -148,6 +149,46 @@ def decode_joint_state(cdr: bytes) -> tuple[int, tuple[str, ...], np.ndarray, np
     stamp_ns = int(msg.header.stamp.sec) * 1_000_000_000 + int(msg.header.stamp.nanosec)
     return (stamp_ns, tuple(msg.name), np.array(msg.position, dtype=np.float64),
             np.array(msg.velocity, dtype=np.float64), np.array(msg.effort, dtype=np.float64))
+
+
+class JointStateFrame:
+    """The CDR of a JointState with fixed names and 2-element arrays, refilled per message.
+
+    The serial bridge publishes one per device tick, on its latency path: rclpy converts a
+    message object field by field (7 us hot) where publishing bytes takes 2, so the layout is
+    encoded once here and each message only packs the stamp and the six doubles in place.
+    """
+
+    _PROBE_SEC, _PROBE_NANOSEC = 0x1234_5678, 0x0765_4321
+    _PROBES = ((1.25, 2.25), (3.25, 4.25), (5.25, 6.25))   # position, velocity, effort
+
+    def __init__(self, names: Sequence[str]):
+        if len(names) != 2:
+            raise InvalidInput(f"names = {list(names)!r}: JointStateFrame holds two joints")
+        cdr = encode_joint_state(self._PROBE_SEC * 1_000_000_000 + self._PROBE_NANOSEC,
+                                 names, *self._PROBES)
+        # the offsets are found, not computed: CDR alignment is rosbags' business
+        self._stamp_at = self._offset(cdr, struct.pack("<iI", self._PROBE_SEC,
+                                                       self._PROBE_NANOSEC))
+        self._arrays_at = tuple(self._offset(cdr, struct.pack("<2d", *probe))
+                                for probe in self._PROBES)
+        self._buffer = bytearray(cdr)
+
+    @staticmethod
+    def _offset(cdr: bytes, pattern: bytes) -> int:
+        at = cdr.find(pattern)
+        if at < 0 or cdr.find(pattern, at + 1) >= 0:   # pragma: no cover - layout guard
+            raise BagError("<JointStateFrame>", f"pattern {pattern.hex()} not unique in CDR")
+        return at
+
+    def pack(self, stamp_ns: int, position: Sequence[float], velocity: Sequence[float],
+             effort: Sequence[float]) -> bytes:
+        """CDR bytes of this JointState (``stamp_ns`` >= 0; two floats per array)."""
+        buf = self._buffer
+        struct.pack_into("<iI", buf, self._stamp_at, *divmod(stamp_ns, 1_000_000_000))
+        for at, values in zip(self._arrays_at, (position, velocity, effort)):
+            struct.pack_into("<2d", buf, at, *values)
+        return bytes(buf)
 
 
 # --------------------------------------------------------------------------- episode records

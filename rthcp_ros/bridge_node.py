@@ -25,7 +25,6 @@ from __future__ import annotations
 
 import json
 import sys
-from array import array
 import threading
 import time
 
@@ -36,10 +35,10 @@ from std_msgs.msg import Float64MultiArray, String
 from std_srvs.srv import Trigger
 
 from rthcp_core import task as task_fn
-from rthcp_core.bag import EpisodeEvent
+from rthcp_core.bag import EpisodeEvent, JointStateFrame
 from rthcp_core.config import ConfigError, SafetyConfig, SerialConfig
-from rthcp_core.ros_logic import BridgeParams, Rolling, TickJitter, joint_state_fields, \
-    ns_to_stamp
+from rthcp_core.ros_logic import JOINT_NAMES, BridgeParams, Rolling, TickJitter, \
+    joint_state_fields
 from rthcp_core.safety import HomingRoutine, SafetyLayer
 from rthcp_ros import common
 
@@ -100,7 +99,7 @@ class BridgeNode(Node):
         self.work_ms = Rolling()               # wake -> joint state published
         self.rx_to_publish_ms = Rolling()      # serial: State bytes read -> published
         self._percentiles: dict | None = None  # serial: refreshed by the tick thread
-        self._state_msg: JointState | None = None
+        self._state_frame = JointStateFrame(JOINT_NAMES)
         self._percentiles_at = 0.0
         self._ros_minus_monotonic_ns = self._clock_offset_ns()
 
@@ -308,18 +307,10 @@ class BridgeNode(Node):
         return every > 0 and (episode + 1) % every == 0
 
     def _publish_state(self, stamp_ns: int, state, applied_v: float) -> None:
-        """One JointState message, refilled each tick (publish() serialises it at once):
-        its field setters validate lists element by element, which took longer than the
-        publish itself, and take a fast path for array('d')."""
-        msg = self._state_msg
-        if msg is None:
-            msg = self._state_msg = JointState()
-            msg.name = joint_state_fields(state, applied_v)[0]
-        msg.header.stamp.sec, msg.header.stamp.nanosec = ns_to_stamp(stamp_ns)
+        """One JointState, published as CDR bytes packed in place (bag.JointStateFrame):
+        rclpy's conversion of a message object costs more than the publish itself."""
         _, position, velocity, effort = joint_state_fields(state, applied_v)
-        msg.position, msg.velocity, msg.effort = (array("d", position), array("d", velocity),
-                                                  array("d", effort))
-        self.state_pub.publish(msg)
+        self.state_pub.publish(self._state_frame.pack(stamp_ns, position, velocity, effort))
 
     def _publish_event(self, event: EpisodeEvent) -> None:
         self.episode_pub.publish(String(data=event.to_json()))

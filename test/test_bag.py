@@ -14,8 +14,8 @@ from rosbags.interfaces import MessageDefinitionFormat
 from rosbags.rosbag2 import Reader
 
 from rthcp_core import bag
-from rthcp_core.bag import (EPISODE_TOPIC, BagError, BagWriter, EpisodeEvent, decode,
-                            decode_episode_event, decode_joint_state, encode,
+from rthcp_core.bag import (EPISODE_TOPIC, BagError, BagWriter, EpisodeEvent, JointStateFrame,
+                            decode, decode_episode_event, decode_joint_state, encode,
                             encode_episode_event, encode_joint_state, list_closed_splits,
                             message, qos_profile_yaml, read_messages, read_split_safely)
 from rthcp_core.validation import InvalidInput
@@ -66,6 +66,22 @@ def write_episode(writer: BagWriter, ticks: int, episode: int = 0, first_tick: i
     put(EPISODE_TOPIC, encode_episode_event(
         EpisodeEvent("end", episode, first_tick + ticks - 1, t_end, terminated=True)), t_end + 2000)
     return written
+
+
+def test_joint_state_frame_packs_the_bytes_a_full_encode_gives():
+    frame = JointStateFrame(["rotor", "pendulum"])
+    rng = np.random.default_rng(0)
+    for k in range(20):                       # refilled in place: nothing of k-1 survives
+        stamp_ns = T0_NS + k * PERIOD_NS + int(rng.integers(0, 10**9))
+        position, velocity, effort = (tuple(rng.normal(size=2)) for _ in range(3))
+        packed = frame.pack(stamp_ns, position, velocity, effort)
+        assert packed == encode_joint_state(stamp_ns, ["rotor", "pendulum"], position,
+                                            velocity, effort)
+    stamp, names, *arrays = decode_joint_state(packed)
+    assert stamp == stamp_ns and names == ("rotor", "pendulum")
+    np.testing.assert_array_equal(arrays[0], position)
+    with pytest.raises(InvalidInput, match="two joints"):
+        JointStateFrame(["rotor"])
 
 
 def test_rosbags_reads_every_message_with_types_and_definitions(tmp_path):
