@@ -53,10 +53,11 @@ def _qos(depth: int, latched: bool = False) -> QoSProfile:
 #: reliable, volatile: on loopback every state must arrive (recorded = published); depth 50
 #: (1 s) so a subscriber stalled for a moment (the recorder flushing) catches up, not drops.
 JOINT_STATES_QOS = _qos(50)
-#: reliable, depth 10: only the newest command matters to the bridge, but none is lost.
-COMMAND_QOS = _qos(10)
-#: reliable, depth 10: a plan is small and each one must reach the executor.
-PLAN_QOS = _qos(10)
+#: reliable, depth 50 (1 s): only the newest command matters to the bridge, but the recorder
+#: must get every one, also after a 200 ms stall (depth 10 lost 6 in a run on a stalling VM).
+COMMAND_QOS = _qos(50)
+#: reliable, depth 50: a plan is small and each one must reach the executor and the recorder.
+PLAN_QOS = _qos(50)
 #: reliable, transient_local, depth 20: a node (recorder, learner) that joins late still gets
 #: the latest boundaries; consumers ignore duplicates.
 EPISODE_QOS = _qos(20, latched=True)
