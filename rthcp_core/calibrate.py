@@ -114,6 +114,31 @@ def measure_inference_time(planner: HybridPlanner | PlannerFactory,
     return rows
 
 
+def calibrated_delay(measure: Callable[[], dict[str, Any]], horizon: int, period_s: float,
+                     margin: float = 1.0, attempts: int = 3) -> tuple[int, list[dict[str, Any]]]:
+    """d = H_e,min(margin x T_i p99) from ``measure()`` (one Table I row), and the rows measured.
+
+    A calibration takes few plans (tens), so one stall of the machine sets its p99 on its own.
+    A d the plan horizon cannot cover is therefore measured again, up to ``attempts`` times,
+    and the smallest d is kept; only if every attempt needs d > horizon is it refused.
+    """
+    if attempts < 1:
+        raise InvalidInput(f"attempts = {attempts!r}: must be >= 1")
+    rows: list[dict[str, Any]] = []
+    best = None
+    for _ in range(attempts):
+        row = measure()
+        rows.append(row)
+        d = he_min(margin * row["p99_ms"] / 1e3, period_s)
+        best = d if best is None else min(best, d)
+        if best <= horizon:
+            return best, rows
+    p99s = ", ".join(f"{row['p99_ms']:.1f}" for row in rows)
+    raise ConfigError(f"planner.horizon = {horizon}: below the calibrated d = {best} in all "
+                      f"{attempts} calibrations (T_i p99 {p99s} ms): a plan could not cover "
+                      "the time until the next one")
+
+
 def format_table(rows: list[dict[str, Any]]) -> str:
     """Plain-text Table I (H^p, T_i mean +- std, p50, p99, delay, H_e,min)."""
     lines = ["H^p   T_i mean+-std (ms)   p50 (ms)   p99 (ms)   delay   H_e,min(p99)   "

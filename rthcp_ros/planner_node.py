@@ -141,22 +141,24 @@ class PlannerNode(Node):
         if run.delay_steps > 0:
             self.get_logger().info(f"d = {run.delay_steps} (fixed by delay_steps)")
             return run.delay_steps
-        from rthcp_core.calibrate import format_table, he_min, measure_inference_time
+        from rthcp_core.calibrate import calibrated_delay, format_table, measure_inference_time
         cfg = run.planner
-        (row,) = measure_inference_time(self.hybrid, horizons=(cfg.horizon,),
-                                        n=self.params.calibration_plans,
-                                        period_s=self.period_s, pending_steps=2, warmup=5,
-                                        seed=run.seed)
         margin = self.params.calibration_margin
-        d = he_min(margin * row["p99_ms"] / 1e3, self.period_s)
-        self.get_logger().info(
-            f"calibration (Table I), P={cfg.population} I={cfg.iterations} "
-            f"threads={cfg.threads} dtype={cfg.dtype}, {row['n']} plans:\n"
-            f"{format_table([row])}\n-> d = H_e,min({margin} x T_i p99) = {d} "
-            f"({d * self.period_s * 1e3:.0f} ms)")
-        if d > cfg.horizon:
-            raise ConfigError(f"planner.horizon = {cfg.horizon}: below the calibrated d = {d} "
-                              "(a plan could not cover the time until the next one)")
+
+        def measure() -> dict:
+            (row,) = measure_inference_time(self.hybrid, horizons=(cfg.horizon,),
+                                            n=self.params.calibration_plans,
+                                            period_s=self.period_s, pending_steps=2,
+                                            warmup=5, seed=run.seed)
+            self.get_logger().info(
+                f"calibration (Table I), P={cfg.population} I={cfg.iterations} "
+                f"threads={cfg.threads} dtype={cfg.dtype}, {row['n']} plans:\n"
+                f"{format_table([row])}")
+            return row
+
+        d, _ = calibrated_delay(measure, cfg.horizon, self.period_s, margin)
+        self.get_logger().info(f"-> d = H_e,min({margin} x T_i p99) = {d} "
+                               f"({d * self.period_s * 1e3:.0f} ms)")
         return d
 
     def _warm_up(self, plans: int = 10) -> None:

@@ -5,8 +5,9 @@ import json
 
 import pytest
 
-from rthcp_core.calibrate import bench_plan, format_table, he_min, measure_inference_time
-from rthcp_core.config import FurutaParams, ModelConfig, PlannerConfig, TaskConfig, TD3Config
+from rthcp_core.calibrate import (bench_plan, calibrated_delay, format_table, he_min,
+                                  measure_inference_time)
+from rthcp_core.config import ConfigError, FurutaParams, ModelConfig, PlannerConfig, TaskConfig, TD3Config
 from rthcp_core.model import make_model
 from rthcp_core.planner import HybridPlanner
 from rthcp_core.td3 import TD3Agent
@@ -76,3 +77,25 @@ def test_bench_plan_dict_is_json_and_consistent() -> None:
     assert (out["dtype"], out["threads"], out["population"], out["horizon"]) == \
         ("float32", 1, 16, 3)
     assert out["n"] == 6 and out["hidden_sizes"] == [8, 8] and not out["torch_compile"]
+
+
+def _measurements(*p99s_ms):
+    rows = iter([{"p99_ms": p} for p in p99s_ms])
+    return lambda: next(rows)
+
+
+def test_a_calibration_spoilt_by_one_stall_is_measured_again():
+    # 126 ms p99 (one stall in 50 plans) -> d = 10 > H^p = 5: measured again, 15 ms -> d = 2
+    d, rows = calibrated_delay(_measurements(126.0, 15.0, 11.0), horizon=5, period_s=0.02,
+                               margin=1.5)
+    assert d == 2 and [r["p99_ms"] for r in rows] == [126.0, 15.0]
+    d, rows = calibrated_delay(_measurements(15.0), horizon=5, period_s=0.02)
+    assert d == 1 and len(rows) == 1                 # a d the horizon covers: measured once
+
+
+def test_a_machine_too_slow_in_every_calibration_is_refused_naming_the_horizon():
+    with pytest.raises(ConfigError, match=r"planner.horizon = 5: below the calibrated d = 7 "
+                                          r"in all 3 calibrations \(T_i p99 300.0, 200.0, 130.0"):
+        calibrated_delay(_measurements(300.0, 200.0, 130.0), horizon=5, period_s=0.02)
+    with pytest.raises(InvalidInput, match="attempts"):
+        calibrated_delay(_measurements(1.0), horizon=5, period_s=0.02, attempts=0)
