@@ -52,7 +52,26 @@ def read_through_outage(backend, n, voltage_v=0.0, timeout_s=3.0):
     return samples, nones
 
 
-def stream(backend, n, voltage_v=None, timeout_s=0.2):
+def read_after_fault(backend, before, inject, n):
+    """Inject a fault and read through it: (States from before it, ``n`` from after, empty
+    reads). States that continue ``before``'s sequence without a gap were sent before the
+    fault took effect (still queued in the backend or in the kernel) and join ``before``;
+    every fault here makes the sequence jump (ticks missed, or a reboot's restart)."""
+    inject()
+    before, after, empty = list(before), [], 0
+    while len(after) < n:
+        samples, nones = read_through_outage(backend, 1)
+        empty += nones
+        if not samples:
+            break                                   # timed out: the test's asserts say so
+        if not after and samples[0].seq == before[-1].seq + 1:
+            before.append(samples[0])
+        else:
+            after.append(samples[0])
+    return before, after, empty
+
+
+def stream(backend, n, voltage_v=None, timeout_s=1.0):
     """Read n samples, writing ``voltage_v`` after each (None: write nothing)."""
     samples = []
     while len(samples) < n:
@@ -132,9 +151,8 @@ def test_watchdog_zeroes_the_motor_when_commands_stop(emulator):
 
 def test_unplug_and_replug_is_recovered_and_reported(emulator):
     with backend_for(emulator, reconnect_backoff_s=0.02, reconnect_backoff_max_s=0.1) as backend:
-        before = stream(backend, 5, voltage_v=0.0)
-        emulator.disconnect(0.3)
-        after, nones = read_through_outage(backend, 5)
+        before, after, nones = read_after_fault(backend, stream(backend, 5, voltage_v=0.0),
+                                                lambda: emulator.disconnect(0.3), 5)
         diag = backend.diagnostics()
     assert len(after) == 5 and nones >= 3
     assert after[0].seq > before[-1].seq + 10            # the device kept ticking meanwhile
@@ -149,9 +167,10 @@ def test_unplug_and_replug_is_recovered_and_reported(emulator):
 
 def test_a_board_rebooted_by_the_unplug_starts_a_new_stream(emulator):
     with backend_for(emulator, reconnect_backoff_s=0.02, reconnect_backoff_max_s=0.1) as backend:
-        before = stream(backend, 5, voltage_v=0.0)
-        emulator.disconnect(0.3, reboot=True)
-        after, _ = read_through_outage(backend, 5)
+        # 0.8 s of ticks first: the rebooted board's seq and clock must come back below them
+        # even when a loaded host takes a while to reconnect and handshake
+        before, after, _ = read_after_fault(backend, stream(backend, 40, voltage_v=0.0),
+                                            lambda: emulator.disconnect(0.3, reboot=True), 5)
         diag = backend.diagnostics()
     assert len(after) == 5 and emulator.stats["reboots"] == 1
     assert after[0].seq < before[-1].seq and after[0].device_time_s < before[-1].device_time_s
@@ -200,9 +219,8 @@ def test_writes_from_another_thread_survive_an_unplug(emulator):
 
 def test_a_short_stall_is_an_outage_on_the_open_port_and_no_tick_is_discarded(emulator):
     with backend_for(emulator, stall_timeout_s=0.1, stall_reopen_s=2.0) as backend:
-        before = stream(backend, 3, voltage_v=0.0)
-        emulator.stall(0.35)
-        after, nones = read_through_outage(backend, 3)
+        before, after, nones = read_after_fault(backend, stream(backend, 3, voltage_v=0.0),
+                                                lambda: emulator.stall(0.35), 3)
         diag = backend.diagnostics()
     assert len(after) == 3 and nones >= 2
     assert diag["outages"] == 1 and diag["stalls"] == 1 and diag["stall_recoveries"] == 1
