@@ -18,7 +18,7 @@ import numpy as np
 import torch
 import yaml
 
-from rthcp_core.calibrate import he_min
+from rthcp_core.calibrate import calibrated_delay
 from rthcp_core.checkpoint import latest_checkpoint, load_checkpoint, save_checkpoint
 from rthcp_core.config import RunConfig, from_dict, to_dict
 from rthcp_core.controllers import RTHCPController, TD3Controller
@@ -64,11 +64,17 @@ def build_agent(config: RunConfig, learner: Learner | None = None) -> Agent:
         controller = RTHCPController(planner, noise, rng)
     else:
         controller = TD3Controller(learner.agent, noise, rng)
-    if config.delay_steps == 0 or config.inference_jitter:
-        times = decision_times(controller, n=100, pending_steps=max(config.delay_steps, 1))
+    pending_steps = max(config.delay_steps, 1)
+    if config.inference_jitter and config.delay_steps > 0:
+        times = decision_times(controller, n=100, pending_steps=pending_steps)
     delay = config.delay_steps
     if delay == 0:
-        delay = he_min(float(np.percentile(times, 99)), config.task.period_s)
+        def measure() -> dict:
+            times[:] = decision_times(controller, n=100, pending_steps=pending_steps)
+            return {"p99_ms": float(np.percentile(times, 99)) * 1e3}
+        # the same rule as the planner node: re-measured if one stall sets d past H^p
+        horizon = config.planner.horizon if planner is not None else math.inf
+        delay, _ = calibrated_delay(measure, horizon, config.task.period_s)
     return Agent(learner, controller, planner, delay, times, step_ref)
 
 
