@@ -114,19 +114,23 @@ def measure_inference_time(planner: HybridPlanner | PlannerFactory,
     return rows
 
 
-def calibrated_delay(measure: Callable[[], dict[str, Any]], horizon: int, period_s: float,
-                     margin: float = 1.0, attempts: int = 3) -> tuple[int, list[dict[str, Any]]]:
+def calibrated_delay(measure: Callable[[], dict[str, Any]], horizon: float, period_s: float,
+                     margin: float = 1.0, attempts: int = 3, pause_s: float = 0.0
+                     ) -> tuple[int, list[dict[str, Any]]]:
     """d = H_e,min(margin x T_i p99) from ``measure()`` (one Table I row), and the rows measured.
 
     A calibration takes few plans (tens), so one stall of the machine sets its p99 on its own.
-    A d the plan horizon cannot cover is therefore measured again, up to ``attempts`` times,
-    and the smallest d is kept; only if every attempt needs d > horizon is it refused.
+    A d the plan horizon cannot cover is therefore measured again, ``pause_s`` later (other
+    processes starting at the same time), up to ``attempts`` times, and the smallest d is
+    kept; only if every attempt needs d > horizon is it refused.
     """
     if attempts < 1:
         raise InvalidInput(f"attempts = {attempts!r}: must be >= 1")
     rows: list[dict[str, Any]] = []
     best = None
-    for _ in range(attempts):
+    for attempt in range(attempts):
+        if attempt:
+            time.sleep(pause_s)
         row = measure()
         rows.append(row)
         d = he_min(margin * row["p99_ms"] / 1e3, period_s)

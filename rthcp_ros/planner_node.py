@@ -156,7 +156,8 @@ class PlannerNode(Node):
                 f"{format_table([row])}")
             return row
 
-        d, _ = calibrated_delay(measure, cfg.horizon, self.period_s, margin)
+        # the graph's other nodes start at the same time: spread the attempts out
+        d, _ = calibrated_delay(measure, cfg.horizon, self.period_s, margin, pause_s=2.0)
         self.get_logger().info(f"-> d = H_e,min({margin} x T_i p99) = {d} "
                                f"({d * self.period_s * 1e3:.0f} ms)")
         return d
