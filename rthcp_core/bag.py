@@ -121,10 +121,20 @@ def decode(type_name: str, cdr: bytes):
                            f"{type(err).__name__}: {err}") from None
 
 
+# builtin_interfaces/Time keeps whole seconds in an int32: stamps end in January 2038
+STAMP_LIMIT_NS = 2**31 * 1_000_000_000
+
+
+def _require_stamp(stamp_ns: int) -> None:
+    if (isinstance(stamp_ns, bool) or not isinstance(stamp_ns, (int, np.integer))
+            or not 0 <= stamp_ns < STAMP_LIMIT_NS):
+        raise InvalidInput(f"stamp_ns must be an integer in [0, {STAMP_LIMIT_NS}) "
+                           f"(a ROS Time), got {stamp_ns!r}")
+
+
 def _stamp(stamp_ns: int):
     store = typestore()
-    if isinstance(stamp_ns, bool) or not isinstance(stamp_ns, (int, np.integer)) or stamp_ns < 0:
-        raise InvalidInput(f"stamp_ns must be a non-negative integer, got {stamp_ns!r}")
+    _require_stamp(stamp_ns)
     sec, nanosec = divmod(int(stamp_ns), 1_000_000_000)
     return store.types["builtin_interfaces/msg/Time"](sec=sec, nanosec=nanosec)
 
@@ -183,7 +193,8 @@ class JointStateFrame:
 
     def pack(self, stamp_ns: int, position: Sequence[float], velocity: Sequence[float],
              effort: Sequence[float]) -> bytes:
-        """CDR bytes of this JointState (``stamp_ns`` >= 0; two floats per array)."""
+        """CDR bytes of this JointState (``stamp_ns`` a ROS Time; two floats per array)."""
+        _require_stamp(stamp_ns)
         buf = self._buffer
         struct.pack_into("<iI", buf, self._stamp_at, *divmod(stamp_ns, 1_000_000_000))
         for at, values in zip(self._arrays_at, (position, velocity, effort)):

@@ -1,6 +1,7 @@
 """rosbag2 bags written by rthcp_core.bag: read back by rosbags (an independent reader), split,
 crash-tolerant, and readable by the learner's helpers."""
 import os
+import re
 import subprocess
 import sys
 import textwrap
@@ -82,6 +83,11 @@ def test_joint_state_frame_packs_the_bytes_a_full_encode_gives():
     np.testing.assert_array_equal(arrays[0], position)
     with pytest.raises(InvalidInput, match="two joints"):
         JointStateFrame(["rotor"])
+    for bad_stamp in (-1, 2**31 * 10**9, 1.5e9):     # before 1970, past 2038, not an integer
+        with pytest.raises(InvalidInput, match=re.escape(f"got {bad_stamp!r}")):
+            frame.pack(bad_stamp, position, velocity, effort)
+        with pytest.raises(InvalidInput, match=re.escape(f"got {bad_stamp!r}")):
+            encode_joint_state(bad_stamp, ["rotor", "pendulum"], position, velocity, effort)
 
 
 def test_rosbags_reads_every_message_with_types_and_definitions(tmp_path):
