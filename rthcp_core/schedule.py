@@ -40,7 +40,7 @@ class LearnerStats:
     imagination_rounds: int = 0
     last_critic_loss: float = float("nan")
     last_actor_loss: float = float("nan")
-    last_model_loss: float = float("nan")
+    last_model_loss: float = float("nan")   # last fit's final multi-step loss (normalised)
     update_seconds: float = 0.0
     version: int = 0                      # bumps whenever the planning networks change
     history: list = field(default_factory=list)
@@ -135,10 +135,11 @@ class Learner:
                            self.config.model, episode_id=data["episode_id"],
                            generator=self.generator)
         self.stats.model_fits += 1
-        self.stats.last_model_loss = float(result.get("loss", float("nan")))
+        self.stats.last_model_loss = float(result["pred_loss_last"])
         self.stats.update_seconds += time.perf_counter() - t0
-        log.info("model refit %d on %d transitions: %s (%.1f s)", self.stats.model_fits,
-                 len(self.real), result, time.perf_counter() - t0)
+        log.info("model refit %d on %d transitions: loss %.4g -> %.4g over %d steps (%.1f s)",
+                 self.stats.model_fits, len(self.real), result["pred_loss_first"],
+                 result["pred_loss_last"], result["steps"], time.perf_counter() - t0)
         return result
 
     @torch.no_grad()

@@ -49,6 +49,7 @@ def test_model_refit_and_imagination_are_due_by_steps():
     _fill(learner, 350)
     assert learner.between_episodes(350)                 # first fit (>= model_fit_first)
     assert learner.stats.model_fits == 1 and learner.stats.imagination_rounds == 1
+    assert np.isfinite(learner.stats.last_model_loss) and learner.stats.last_model_loss > 0
     assert learner.stats.imagined_transitions > 0
     assert not learner.between_episodes(500)             # nothing due yet
     assert learner.between_episodes(760)                 # 410 steps after the first fit
