@@ -308,7 +308,12 @@ class DecisionSchedule:
 
     def on_state(self, active: bool = True) -> bool:
         self.tick += 1
-        if not active or self.busy or self.tick < self.next_decision:
+        if not active:
+            # nothing is due while inactive (between episodes): the first decision after it
+            # is on time, not late
+            self.next_decision = max(self.next_decision, self.tick + 1)
+            return False
+        if self.busy or self.tick < self.next_decision:
             return False
         self.late += self.tick > self.next_decision
         self.busy = True

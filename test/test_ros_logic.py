@@ -181,6 +181,21 @@ def test_decision_schedule_every_d_and_late_when_busy():
         DecisionSchedule(0)
 
 
+def test_decision_schedule_does_not_call_the_first_decision_after_a_pause_late():
+    # between episodes (homing on the robot) the planner is inactive: nothing is due then,
+    # so the new episode's first decision is on time (it was counted late, and the planner's
+    # /diagnostics said WARN "decisions late" after every homing)
+    sched = DecisionSchedule(2)
+    assert sched.on_state() and (sched.done() or True)          # tick 0
+    assert not sched.on_state()                                  # tick 1
+    assert [sched.on_state(active=False) for _ in range(10)] == [False] * 10
+    assert sched.on_state() and sched.late == 0                  # tick 12
+    sched.done()
+    assert not sched.on_state() and sched.on_state()             # ticks 13, 14: every d
+    sched.done()
+    assert sched.on_state(active=False) is False and sched.late == 0
+
+
 # --------------------------------------------------------------------------- transitions
 
 def _sample(k: int, state, volts: float | None) -> JointSample:
