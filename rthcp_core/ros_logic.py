@@ -424,6 +424,8 @@ class TransitionBuilder:
     across an episode boundary; states outside every episode (homing) are dropped.
     """
 
+    KEEP_UNCLAIMED_NS = NS_PER_S    # states outside every known episode, kept this long
+
     def __init__(self, task: TaskConfig) -> None:
         self.task = task
         self.max_gap_ns = int(1.5 * task.period_s * NS_PER_S)
@@ -485,7 +487,9 @@ class TransitionBuilder:
         """Drop samples no open episode can still claim (keeps memory bounded)."""
         open_starts = [ev.stamp_ns for n, ev in self._starts.items()
                        if (n, ev.stamp_ns) not in self._done]
-        horizon = min(open_starts) if open_starts else self._newest_ns + 1
+        # with no episode open, the newest states may still belong to one whose start record
+        # comes in the next split (recorded just after its first state): keep the last second
+        horizon = min(open_starts) if open_starts else self._newest_ns - self.KEEP_UNCLAIMED_NS
         old = [s for s in self._samples if s < horizon]
         for stamp in old:
             del self._samples[stamp]

@@ -257,6 +257,32 @@ def test_states_outside_episodes_are_dropped():
     assert builder.dropped_samples == 3
 
 
+def test_first_state_recorded_before_its_start_record_in_the_previous_split_is_kept():
+    # the recorder cuts a split just before each start record; a first state taken from DDS
+    # before that record lands in the previous split, and the learner pops episodes after
+    # every split: that state was dropped as "outside every episode" (a lost transition and
+    # missing_ticks 1 for such an episode)
+    builder = TransitionBuilder(TaskConfig())
+    builder.add_event(EpisodeEvent("start", 0, 0, T0))
+    for k in range(5):
+        builder.add_sample(_sample(k, [0, 0, 0, 0], 1.0))
+    builder.add_event(EpisodeEvent("end", 0, 4, T0 + 4 * DT_NS))
+    builder.add_sample(_sample(5, [0, 0, 0, 0], 1.0))          # episode 1's first state
+    (first,) = builder.pop_finished()                           # end of split 0
+    assert len(first.transitions) == 4
+    builder.add_event(EpisodeEvent("start", 1, 5, T0 + 5 * DT_NS))
+    for k in range(6, 10):
+        builder.add_sample(_sample(k, [0, 0, 0, 0], 1.0))
+    builder.add_event(EpisodeEvent("end", 1, 9, T0 + 9 * DT_NS))
+    (second,) = builder.pop_finished()
+    assert len(second.transitions) == 4 and second.missing_ticks == 0
+    # states outside every episode still go once they are a second old (memory stays bounded)
+    for k in range(10, 70):
+        builder.add_sample(_sample(k, [0, 0, 0, 0], 0.0))
+        builder.pop_finished()
+    assert len(builder._samples) <= 51
+
+
 # --------------------------------------------------------------------------- parameters
 
 @pytest.mark.parametrize("cls, values, name", [
