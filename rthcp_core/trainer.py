@@ -128,7 +128,8 @@ def train(config: RunConfig, output_dir: str | Path, progress: bool = True,
     if ckpt is not None:
         meta = learner.load_payload(load_checkpoint(ckpt))
         step, episode = meta["step"], meta["episode"]
-        rows = _read_rows(out / "eval.csv")
+        # rows after the checkpoint evaluated a trajectory the resumed run does not repeat
+        rows = [row for row in _read_rows(out / "eval.csv") if row["step"] <= step]
         log.info("resumed from %s at step %d", ckpt, step)
     (out / "config.yaml").write_text(yaml.safe_dump(to_dict(config), sort_keys=False))
     agent = build_agent(config, learner)

@@ -8,7 +8,7 @@ import pytest
 
 from rthcp_core import cli
 from rthcp_core.config import (ModelConfig, PlannerConfig, RunConfig, ScheduleConfig,
-                               TD3Config)
+                               TaskConfig, TD3Config)
 from rthcp_core.trainer import evaluate, train
 from rthcp_core.twin import make_env
 
@@ -91,3 +91,30 @@ def test_cli_refuses_a_corrupt_checkpoint(tmp_path):
     bad.write_bytes(b"not a checkpoint")
     with pytest.raises(CheckpointError, match="checkpoint_00000001.pt"):
         cli.main(["evaluate", str(bad), "--output", str(tmp_path)])
+
+
+# A TD3 run of a few hundred 50-step ticks: seconds, for the resume bookkeeping tests.
+TINY = RunConfig(
+    algorithm="td3", seed=0, delay_steps=1, task=TaskConfig(episode_steps=50),
+    td3=TD3Config(hidden_sizes=[16, 16], batch_size=32),
+    schedule=ScheduleConfig(total_steps=300, learning_starts=64, eval_every=100,
+                            eval_episodes=1, checkpoint_every=200))
+
+
+def _eval_steps(out):
+    return [int(r["step"]) for r in csv.DictReader((out / "eval.csv").open())]
+
+
+def test_resume_drops_evaluations_newer_than_the_checkpoint(tmp_path):
+    """A run killed after an evaluation but before the next checkpoint: the resumed run
+    retrains from the checkpoint, so the rows after it describe a lost trajectory."""
+    train(TINY, tmp_path, progress=False)
+    checkpoints = sorted((tmp_path / "checkpoints").glob("*.pt"))
+    assert len(checkpoints) == 2
+    checkpoints[-1].unlink()                      # the kill: only the first one survives
+    resumed_from = int(checkpoints[0].stem.split("_")[1])
+    summary = train(TINY, tmp_path, progress=False)
+    steps = _eval_steps(tmp_path)
+    assert steps == sorted(set(steps))            # one row per step, in order
+    assert steps[-1] == summary["steps"]          # the final evaluation is of this run
+    assert [s for s in steps if s <= resumed_from] == [0, 100, resumed_from]
