@@ -46,6 +46,11 @@ class LearnerStats:
     history: list = field(default_factory=list)
 
 
+#: LearnerStats fields a checkpoint carries; the data sizes are re-read from the buffers
+_RESUMED_STATS = ("td3_updates", "model_fits", "imagination_rounds", "last_critic_loss",
+                  "last_actor_loss", "last_model_loss", "update_seconds")
+
+
 def _due(step: int, last_step: int, every: int) -> bool:
     """Never done yet (last_step < 0), or ``every`` steps have passed since it was."""
     return last_step < 0 or step - last_step >= every
@@ -201,7 +206,8 @@ class Learner:
                      "version": int(self.stats.version),
                      "algorithm": self.config.algorithm,
                      "last_fit_step": int(self._last_fit_step),
-                     "last_imagination_step": int(self._last_imagination_step)},
+                     "last_imagination_step": int(self._last_imagination_step),
+                     "stats": {name: getattr(self.stats, name) for name in _RESUMED_STATS}},
         }
 
     def load_payload(self, payload: dict, with_replay: bool = True) -> dict:
@@ -218,4 +224,8 @@ class Learner:
         self._last_fit_step = int(meta.get("last_fit_step", -1))
         self._last_imagination_step = int(meta.get("last_imagination_step", -1))
         self.stats.version = int(meta.get("version", 0))
+        for name, value in meta.get("stats", {}).items():   # older checkpoints: none
+            if name in _RESUMED_STATS:
+                setattr(self.stats, name, type(getattr(self.stats, name))(value))
+        self.stats.imagined_transitions = len(self.imagined)    # D_im is not checkpointed
         return meta

@@ -94,3 +94,21 @@ def test_checkpoint_round_trip_resumes_networks_and_data(tmp_path):
                                    learner.model.step(states, actions))
     # the schedule continues where it stopped: no refit is due right after resuming
     assert not restored.between_episodes(360)
+
+
+def test_checkpoint_round_trip_keeps_the_learner_counters(tmp_path):
+    """summary.json reports these; a resumed run used to count from zero again."""
+    learner = Learner(_config())
+    _fill(learner, 350)
+    learner.between_episodes(350)
+    learner.after_step(350)
+    path = save_checkpoint(tmp_path / "checkpoint_00000350.pt",
+                           learner.checkpoint_payload(350, 3))
+    restored = Learner(_config())
+    restored.load_payload(load_checkpoint(path))
+    kept = ("td3_updates", "model_fits", "imagination_rounds", "last_critic_loss",
+            "last_actor_loss", "last_model_loss", "update_seconds", "version")
+    assert learner.stats.td3_updates > 20 and learner.stats.model_fits == 1
+    assert {k: getattr(restored.stats, k) for k in kept} == \
+        {k: getattr(learner.stats, k) for k in kept}
+    assert restored.stats.real_transitions == len(restored.real)
