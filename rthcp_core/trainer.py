@@ -133,6 +133,7 @@ def train(config: RunConfig, output_dir: str | Path, progress: bool = True,
         log.info("resumed from %s at step %d", ckpt, step)
     (out / "config.yaml").write_text(yaml.safe_dump(to_dict(config), sort_keys=False))
     agent = build_agent(config, learner)
+    agent.step_ref["step"] = step        # a resumed run's exploration noise goes on decaying
     sched = config.schedule
     env = make_env(config)
     runner = make_runner(config, agent, env, config.seed + 10)

@@ -118,3 +118,17 @@ def test_resume_drops_evaluations_newer_than_the_checkpoint(tmp_path):
     assert steps == sorted(set(steps))            # one row per step, in order
     assert steps[-1] == summary["steps"]          # the final evaluation is of this run
     assert [s for s in steps if s <= resumed_from] == [0, 100, resumed_from]
+
+
+def test_resumed_exploration_noise_continues_its_decay(tmp_path, monkeypatch):
+    """The exploration schedule reads the training step; after a resume it started at 0."""
+    from rthcp_core.schedule import Learner
+    first = train(TINY, tmp_path, progress=False)
+    seen = []
+    original = Learner.exploration_std
+    monkeypatch.setattr(Learner, "exploration_std",
+                        lambda self, step: seen.append(step) or original(self, step))
+    longer = dataclasses.replace(TINY, schedule=dataclasses.replace(TINY.schedule,
+                                                                    total_steps=400))
+    train(longer, tmp_path, progress=False)
+    assert seen and seen[0] == first["steps"] and seen == sorted(seen)
