@@ -210,6 +210,25 @@ class Learner:
                      "stats": {name: getattr(self.stats, name) for name in _RESUMED_STATS}},
         }
 
+    def _load_replay(self, state: dict) -> None:
+        """D_real as saved; a run resumed with another total_steps has another capacity.
+
+        A larger buffer gets the transitions oldest first (the ring order the model fit
+        relies on); a smaller one would drop data, so the saved capacity is kept instead.
+        """
+        saved_capacity = int(state.get("capacity", self.real.capacity))
+        if saved_capacity >= self.real.capacity:
+            self.real = ReplayBuffer(saved_capacity)
+            self.real.load_state_dict(state)
+        else:
+            saved = ReplayBuffer(saved_capacity)
+            saved.load_state_dict(state)
+            data = saved.arrays()
+            self.real = ReplayBuffer(self.real.capacity)
+            self.real.add_batch(data["state"], data["action"], data["reward"],
+                                data["next_state"], data["terminated"], data["episode_id"])
+        self.stats.real_transitions = len(self.real)
+
     def load_payload(self, payload: dict, with_replay: bool = True) -> dict:
         """Restore networks (and data); returns the payload's meta. Raises on a mismatch."""
         if payload.get("format") != CHECKPOINT_FORMAT:
@@ -219,8 +238,7 @@ class Learner:
         self.agent.load_state_dict(payload["agent"])
         meta = payload["meta"]
         if with_replay and "replay" in payload:
-            self.real.load_state_dict(payload["replay"])
-            self.stats.real_transitions = len(self.real)
+            self._load_replay(payload["replay"])
         self._last_fit_step = int(meta.get("last_fit_step", -1))
         self._last_imagination_step = int(meta.get("last_imagination_step", -1))
         self.stats.version = int(meta.get("version", 0))

@@ -112,3 +112,16 @@ def test_checkpoint_round_trip_keeps_the_learner_counters(tmp_path):
     assert {k: getattr(restored.stats, k) for k in kept} == \
         {k: getattr(learner.stats, k) for k in kept}
     assert restored.stats.real_transitions == len(restored.real)
+
+
+def test_a_run_extended_past_its_budget_resumes_its_replay():
+    """The buffer is sized from total_steps, so `--steps 30000` after a 20k run has a bigger
+    one; resuming used to fail on the capacity mismatch (and a shorter budget too)."""
+    source = Learner(_config(total_steps=20_000))
+    _fill(source, 40)
+    for total_steps in (30_000, 5_000):
+        restored = Learner(_config(total_steps=total_steps))
+        restored.load_payload(source.checkpoint_payload(40, 1))
+        for key, value in source.real.arrays().items():
+            np.testing.assert_array_equal(restored.real.arrays()[key], value, err_msg=key)
+        assert restored.real.capacity >= max(total_steps, 10_000)
