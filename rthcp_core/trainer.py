@@ -19,7 +19,8 @@ import torch
 import yaml
 
 from rthcp_core.calibrate import calibrated_delay
-from rthcp_core.checkpoint import latest_checkpoint, load_checkpoint, save_checkpoint
+from rthcp_core.checkpoint import (latest_checkpoint, list_checkpoints, load_checkpoint,
+                                   save_checkpoint)
 from rthcp_core.config import RunConfig, from_dict, to_dict
 from rthcp_core.controllers import RTHCPController, TD3Controller
 from rthcp_core.metrics import episode_metrics, summarise
@@ -125,6 +126,15 @@ def train(config: RunConfig, output_dir: str | Path, progress: bool = True,
     step = episode = 0
     rows: list[dict] = []
     ckpt = latest_checkpoint(out / "checkpoints") if resume else None
+    if not resume:
+        # this run overwrites eval.csv and summary.json: the replaced run's checkpoints
+        # would otherwise be what the next resume (or the demo's evaluation) picks up
+        stale = list_checkpoints(out / "checkpoints")
+        if stale:
+            log.warning("fresh run: removing %d checkpoint(s) of the run in %s",
+                        len(stale), out)
+        for _, path in stale:
+            path.unlink()
     if ckpt is not None:
         meta = learner.load_payload(load_checkpoint(ckpt))
         step, episode = meta["step"], meta["episode"]

@@ -132,3 +132,16 @@ def test_resumed_exploration_noise_continues_its_decay(tmp_path, monkeypatch):
                                                                     total_steps=400))
     train(longer, tmp_path, progress=False)
     assert seen and seen[0] == first["steps"] and seen == sorted(seen)
+
+
+def test_a_fresh_run_leaves_no_checkpoint_of_the_run_it_replaces(tmp_path):
+    """resume=False (--fresh, the demo) overwrites eval.csv and summary.json; an older, longer
+    run's checkpoints stayed, and were what the demo evaluated and the next resume loaded."""
+    from rthcp_core.checkpoint import latest_checkpoint, load_checkpoint
+    train(TINY, tmp_path, progress=False)
+    shorter = dataclasses.replace(TINY, schedule=dataclasses.replace(TINY.schedule,
+                                                                     total_steps=150))
+    summary = train(shorter, tmp_path, progress=False, resume=False)
+    latest = latest_checkpoint(tmp_path / "checkpoints")
+    assert load_checkpoint(latest)["meta"]["step"] == summary["steps"] < 300
+    assert len(list((tmp_path / "checkpoints").glob("*.pt"))) == 1
