@@ -77,7 +77,8 @@ def cmd_bench_plan(args) -> int:
         config = dataclasses.replace(
             config, planner=dataclasses.replace(config.planner, dtype=args.dtype))
     result = bench_plan(config.planner, task=config.task, model_cfg=config.model,
-                        td3_cfg=config.td3, params=config.physics, n=args.n)
+                        td3_cfg=config.td3, params=config.physics, n=args.n,
+                        seed=config.seed)
     print(json.dumps(result, indent=2))
     return 0
 
