@@ -60,6 +60,11 @@ Actor = Callable[[torch.Tensor], torch.Tensor]                  # features [B, 6
 Critic = Callable[[torch.Tensor, torch.Tensor], torch.Tensor]   # (features, [B, 1]) -> [B, 1]
 
 
+#: the score of a rollout whose return is not finite (the model diverged): finite, so a
+#: softmax over elites that all diverged still gives finite weights
+DIVERGED_RETURN = -1e9
+
+
 @dataclass(frozen=True)
 class PlanResult:
     """One decision: actions for ticks k+d ... k+d+H^p-1 and what the planner believed."""
@@ -110,9 +115,12 @@ def _score(next_states: torch.Tensor, actions: torch.Tensor, nets: _Nets,
     alive = task_fn.terminated(next_states, task).logical_not_().cumprod(0)
     if rewards.shape[0] > 1:
         rewards[1:].mul_(alive[:-1])           # r_t is paid if s_1..s_t were in bounds
-    returns = discounts @ rewards
-    return torch.addcmul(returns, alive[-1], _terminal_value(nets, next_states[-1]),
-                         value=gamma_h)
+    returns = torch.addcmul(discounts @ rewards, alive[-1],
+                            _terminal_value(nets, next_states[-1]), value=gamma_h)
+    # a rollout the model sent to inf / NaN scores NaN, which topk ranks above every
+    # finite return: it is scored far below any real one instead (one op on [n])
+    return torch.nan_to_num_(returns, nan=DIVERGED_RETURN, posinf=DIVERGED_RETURN,
+                             neginf=DIVERGED_RETURN)
 
 
 def _rollout_with_policy(start: torch.Tensor, cem_actions: torch.Tensor,

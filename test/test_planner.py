@@ -360,3 +360,22 @@ def test_a_failing_compile_falls_back_to_eager_with_the_same_plan(monkeypatch,
                                   reference.plan(state, pending).actions)
     with pytest.raises(InvalidInput, match="state"):     # bad input is not a compile error
         failing.plan([np.nan] * 4, pending)
+
+
+class DivergingClockModel(ClockModel):
+    """The clock model, but an action above 0.5 sends the state to inf (a diverged model)."""
+
+    def step(self, state: torch.Tensor, action: torch.Tensor) -> torch.Tensor:
+        nxt = super().step(state, action)
+        return torch.where((action > 0.5)[:, None], torch.full_like(nxt, math.inf), nxt)
+
+
+def test_a_candidate_whose_rollout_diverges_never_wins() -> None:
+    """Its return is NaN; topk ranked NaN above every finite return, so the plan was the
+    diverging sequence, the CEM mean turned NaN and predicted_return read NaN."""
+    cfg = eager(population=200, policy_samples=10, iterations=3, horizon=4, elites=20,
+                init_std=0.8)
+    result = _plan(DivergingClockModel([0.0] * 8), OracleActor(constant=0.0), cfg)
+    assert (result.actions <= 0.5).all()
+    assert math.isfinite(result.predicted_return) and math.isfinite(result.elite_return)
+    assert np.isfinite(result.mean).all()
