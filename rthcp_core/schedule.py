@@ -202,6 +202,9 @@ class Learner:
             "model": self.model.state_dict(),
             "agent": self.agent.state_dict(),
             "replay": self.real.state_dict(),
+            # batch sampling and imagination noise go on where they stopped
+            "random": {"rng": self.rng.bit_generator.state,
+                       "generator": self.generator.get_state()},
             "meta": {"step": int(step), "episode": int(episode),
                      "version": int(self.stats.version),
                      "algorithm": self.config.algorithm,
@@ -237,6 +240,9 @@ class Learner:
         self.model.load_state_dict(payload["model"])
         self.agent.load_state_dict(payload["agent"])
         meta = payload["meta"]
+        if "random" in payload:                      # older checkpoints: none
+            self.rng.bit_generator.state = payload["random"]["rng"]
+            self.generator.set_state(payload["random"]["generator"])
         if with_replay and "replay" in payload:
             self._load_replay(payload["replay"])
         self._last_fit_step = int(meta.get("last_fit_step", -1))

@@ -125,3 +125,19 @@ def test_a_run_extended_past_its_budget_resumes_its_replay():
         for key, value in source.real.arrays().items():
             np.testing.assert_array_equal(restored.real.arrays()[key], value, err_msg=key)
         assert restored.real.capacity >= max(total_steps, 10_000)
+
+
+def test_checkpoint_round_trip_continues_the_learner_random_streams(tmp_path):
+    """Batch sampling and imagination noise went on from the seed's first draws after a
+    resume (the batches of the run's first updates again), not from where they stopped."""
+    learner = Learner(_config())
+    _fill(learner, 350)
+    learner.between_episodes(350)                  # draws from both streams
+    path = save_checkpoint(tmp_path / "checkpoint_00000350.pt",
+                           learner.checkpoint_payload(350, 3))
+    restored = Learner(_config())
+    restored.load_payload(load_checkpoint(path))
+    assert restored.rng.integers(0, 2**62, 4).tolist() == \
+        learner.rng.integers(0, 2**62, 4).tolist()
+    assert torch.equal(torch.randn(4, generator=restored.generator),
+                       torch.randn(4, generator=learner.generator))
