@@ -197,7 +197,15 @@ class BridgeNode(Node):
         with self._lock:
             if self.phase == "reset" or (self._reset_requested and self.phase == "idle"):
                 self._begin_reset()
-        sample = self.backend.read(timeout_s)
+        if wake_s is not None:
+            # sim: read() steps the twin with the voltage written last; a command arriving
+            # during the step (it runs outside the lock otherwise) must not be published as
+            # the voltage of the step it missed
+            with self._lock:
+                sample = self.backend.read(timeout_s)
+                stepped_v = self._written_v
+        else:
+            sample = self.backend.read(timeout_s)
         if sample is None:
             self.read_timeouts += 1
             return
@@ -209,7 +217,7 @@ class BridgeNode(Node):
         state = sample.state
         with self._lock:
             if self.params.backend == "sim":
-                applied_v = self._written_v
+                applied_v = stepped_v
             else:
                 applied_v, self._previous_applied_v = (self._previous_applied_v,
                                                        sample.applied_voltage_v)
