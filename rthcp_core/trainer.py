@@ -21,7 +21,7 @@ import yaml
 from rthcp_core.calibrate import calibrated_delay
 from rthcp_core.checkpoint import (latest_checkpoint, list_checkpoints, load_checkpoint,
                                    save_checkpoint)
-from rthcp_core.config import RunConfig, from_dict, to_dict
+from rthcp_core.config import ConfigError, RunConfig, from_dict, to_dict
 from rthcp_core.controllers import RTHCPController, TD3Controller
 from rthcp_core.metrics import episode_metrics, summarise
 from rthcp_core.planner import HybridPlanner
@@ -51,6 +51,10 @@ class Agent:
 
 def build_agent(config: RunConfig, learner: Learner | None = None) -> Agent:
     """Learner + controller; d from the config, or calibrated from measured T_i."""
+    if config.algorithm == "td3" and config.delay_steps > 1:
+        raise ConfigError(f"RunConfig.delay_steps = {config.delay_steps}: the TD3 baseline "
+                          "decides one action per decision, so d > 1 leaves d - 1 ticks of "
+                          "every d at the fallback; use 1 (or 0 to calibrate)")
     torch.set_num_threads(config.torch_threads)
     learner = learner or Learner(config)
     rng = np.random.default_rng(config.seed + 3)
@@ -74,7 +78,8 @@ def build_agent(config: RunConfig, learner: Learner | None = None) -> Agent:
             times[:] = decision_times(controller, n=100, pending_steps=pending_steps)
             return {"p99_ms": float(np.percentile(times, 99)) * 1e3}
         # the same rule as the planner node: re-measured if one stall sets d past H^p
-        horizon = config.planner.horizon if planner is not None else math.inf
+        # (TD3's "plan" is one action)
+        horizon = config.planner.horizon if planner is not None else 1
         delay, _ = calibrated_delay(measure, horizon, config.task.period_s)
     return Agent(learner, controller, planner, delay, times, step_ref)
 
