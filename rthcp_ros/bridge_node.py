@@ -95,6 +95,7 @@ class BridgeNode(Node):
         self.stale_ticks = 0                   # episode ticks stepped without a new command
         self._fresh_command = False
         self.read_timeouts = 0
+        self.tick_error = ""                   # why the tick thread died ("" = it did not)
         self.jitter = TickJitter(self.period_s)
         self.work_ms = Rolling()               # wake -> joint state published
         self.rx_to_publish_ms = Rolling()      # serial: State bytes read -> published
@@ -189,7 +190,8 @@ class BridgeNode(Node):
                 else:
                     self._tick_once(0.1, None)
         except Exception as err:  # noqa: BLE001 - the motor must see 0 V, then the node ends
-            self.get_logger().error(f"tick thread failed: {type(err).__name__}: {err}")
+            self.tick_error = f"{type(err).__name__}: {err}"
+            self.get_logger().error(f"tick thread failed: {self.tick_error}")
             self._zero()
             raise
 
@@ -360,6 +362,7 @@ class BridgeNode(Node):
                   "commands_ignored": self.commands_ignored,
                   "stale_ticks": self.stale_ticks,
                   "read_timeouts": self.read_timeouts,
+                  "tick_error": self.tick_error or "none",
                   "safety_tripped": self.safety.tripped or "none"}
         for name, count in sorted(self.safety.trips.items()):
             values[f"trips_{name}"] = count
@@ -382,6 +385,9 @@ class BridgeNode(Node):
 
     def collect(self):
         values = self.values(fresh=self.params.backend != "serial")
+        if self.tick_error:       # no more joint states: whatever the phase says
+            return (common.Diagnostics.ERROR, f"tick thread failed: {self.tick_error}",
+                    values)
         if self.params.backend == "serial" and not values["serial_connected"]:
             return (common.Diagnostics.WARN, f"serial link {values['serial_phase']}: "
                     f"{values['serial_outage_cause'] or values['serial_last_error']}", values)

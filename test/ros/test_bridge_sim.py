@@ -50,3 +50,21 @@ def test_a_command_arriving_while_the_twin_steps_is_not_published_as_its_voltage
     assert published == [0.0] + stepped[1:], (published, stepped)
     assert stepped[1:] == [0.5, 1.0, 1.5, 2.0]
 
+
+def test_a_dead_tick_thread_leaves_0_v_and_an_error_on_diagnostics(bridge):
+    # it said OK ("episode 0") while no joint state was published any more
+    assert bridge.collect()[0] == bridge.diagnostics.OK
+    bridge.backend.write(2.0)
+    bridge._written_v = 2.0
+
+    def broken_read(timeout_s):
+        raise RuntimeError("twin exploded")
+
+    bridge.backend.read = broken_read
+    bridge._stop.clear()
+    with pytest.raises(RuntimeError, match="twin exploded"):
+        bridge._loop()
+    assert bridge.backend._voltage_v == 0.0
+    level, message, values = bridge.collect()
+    assert level == bridge.diagnostics.ERROR and "twin exploded" in message
+    assert values["tick_error"] == "RuntimeError: twin exploded"
