@@ -351,6 +351,14 @@ class RunConfig:
                  "must be 'rthcp' or 'td3'")
         _non_negative(self, "delay_steps", "seed")
         _positive(self, "torch_threads")
+        if self.algorithm == "td3":
+            _require(self.delay_steps <= 1, "RunConfig.delay_steps", self.delay_steps,
+                     "must be 0 (calibrate) or 1 for the TD3 baseline: it decides one action "
+                     "at a time, so d > 1 would leave d - 1 ticks of every d at the fallback")
+        else:
+            _require(self.delay_steps <= self.planner.horizon, "RunConfig.delay_steps",
+                     self.delay_steps, f"must be <= planner.horizon ({self.planner.horizon}): "
+                     "a plan of H^p actions cannot feed d > H^p ticks")
 
 
 # --------------------------------------------------------------------------- loading

@@ -51,10 +51,6 @@ class Agent:
 
 def build_agent(config: RunConfig, learner: Learner | None = None) -> Agent:
     """Learner + controller; d from the config, or calibrated from measured T_i."""
-    if config.algorithm == "td3" and config.delay_steps > 1:
-        raise ConfigError(f"RunConfig.delay_steps = {config.delay_steps}: the TD3 baseline "
-                          "decides one action per decision, so d > 1 leaves d - 1 ticks of "
-                          "every d at the fallback; use 1 (or 0 to calibrate)")
     torch.set_num_threads(config.torch_threads)
     learner = learner or Learner(config)
     rng = np.random.default_rng(config.seed + 3)

@@ -130,15 +130,9 @@ class PlannerNode(Node):
 
     def _choose_delay(self) -> int:
         run = self.run
-        if run.algorithm == "td3":
-            if run.delay_steps not in (0, 1):
-                raise ConfigError(f"delay_steps = {run.delay_steps!r}: the TD3 baseline acts "
-                                  "on the next tick (d = 1)")
+        if run.algorithm == "td3":          # RunConfig refuses d > 1 for TD3
             return 1
-        if run.delay_steps > run.planner.horizon:
-            raise ConfigError(f"delay_steps = {run.delay_steps!r}: must be <= planner.horizon "
-                              f"({run.planner.horizon}), or the plan cannot cover the next one")
-        if run.delay_steps > 0:
+        if run.delay_steps > 0:             # RunConfig refuses d > planner.horizon
             self.get_logger().info(f"d = {run.delay_steps} (fixed by delay_steps)")
             return run.delay_steps
         from rthcp_core.calibrate import calibrated_delay, format_table, measure_inference_time

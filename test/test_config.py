@@ -20,6 +20,9 @@ CONFIG_DIR = Path(__file__).resolve().parents[1] / "config"
     ({"planner": {"horizon": "five"}}, "RunConfig.planner.horizon = 'five': must be an integer"),
     ({"planner": {"warm_start": 1}}, "must be true or false"),
     ({"algorithm": "ppo"}, "RunConfig.algorithm = 'ppo'"),
+    # TD3 decides one action at a time: with d = 2 every other tick played 0 V
+    ({"algorithm": "td3", "delay_steps": 2}, "RunConfig.delay_steps = 2: must be 0 (calibrate) or 1"),
+    ({"delay_steps": 6}, "RunConfig.delay_steps = 6: must be <= planner.horizon (5)"),
     ({"twin": {"param_errors": {"mass": 1.1}}}, "TwinConfig.param_errors = 'mass'"),
     ({"td3": {"gamma": 1.5}}, "TD3Config.gamma = 1.5"),
     ({"model": {"kind": "ensemble"}}, "ModelConfig.kind = 'ensemble'"),

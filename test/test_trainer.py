@@ -145,12 +145,3 @@ def test_a_fresh_run_leaves_no_checkpoint_of_the_run_it_replaces(tmp_path):
     latest = latest_checkpoint(tmp_path / "checkpoints")
     assert load_checkpoint(latest)["meta"]["step"] == summary["steps"] < 300
     assert len(list((tmp_path / "checkpoints").glob("*.pt"))) == 1
-
-
-def test_td3_with_more_than_one_step_of_delay_is_refused():
-    """TD3 decides one action per decision: with d = 2 every other tick played 0 V (24 gaps
-    in a 50-tick episode), counted only in eval.csv's gaps column."""
-    from rthcp_core.config import ConfigError
-    from rthcp_core.trainer import build_agent
-    with pytest.raises(ConfigError, match="delay_steps = 2"):
-        build_agent(dataclasses.replace(TINY, delay_steps=2))

@@ -9,6 +9,7 @@ CASES = [
     ("executor", "task.perod_s:=0.02", "unknown parameter(s) ['task.perod_s']"),
     ("bridge", "safety.max_voltage_v:=-1.0", "SafetyConfig.max_voltage_v = -1.0"),
     ("planner", "planner.horizon:=abc", "planner.horizon = 'abc': must be an integer"),
+    ("planner", "delay_steps:=6", "RunConfig.delay_steps = 6: must be <= planner.horizon (5)"),
 ]
 
 
