@@ -11,6 +11,7 @@ import json
 import logging
 import math
 import time
+import dataclasses
 from dataclasses import dataclass
 from pathlib import Path
 
@@ -21,7 +22,7 @@ import yaml
 from rthcp_core.calibrate import calibrated_delay
 from rthcp_core.checkpoint import (latest_checkpoint, list_checkpoints, load_checkpoint,
                                    save_checkpoint)
-from rthcp_core.config import ConfigError, RunConfig, from_dict, to_dict
+from rthcp_core.config import RunConfig, from_dict, to_dict
 from rthcp_core.controllers import RTHCPController, TD3Controller
 from rthcp_core.metrics import episode_metrics, summarise
 from rthcp_core.planner import HybridPlanner
@@ -142,6 +143,7 @@ def train(config: RunConfig, output_dir: str | Path, progress: bool = True,
         # rows after the checkpoint evaluated a trajectory the resumed run does not repeat
         rows = [row for row in _read_rows(out / "eval.csv") if row["step"] <= step]
         log.info("resumed from %s at step %d", ckpt, step)
+        config = with_trained_delay(config, meta)
     (out / "config.yaml").write_text(yaml.safe_dump(to_dict(config), sort_keys=False))
     agent = build_agent(config, learner)
     agent.step_ref["step"] = step        # a resumed run's exploration noise goes on decaying
@@ -181,7 +183,7 @@ def train(config: RunConfig, output_dir: str | Path, progress: bool = True,
             bool(rows) and 0 < sched.stop_return <= rows[-1]["eval_return_mean"])
         if step >= next_ckpt or done:
             save_checkpoint(out / "checkpoints" / f"checkpoint_{step:08d}.pt",
-                            learner.checkpoint_payload(step, episode))
+                            learner.checkpoint_payload(step, episode, agent.delay_steps))
             next_ckpt = step + sched.checkpoint_every
         if done:
             break
@@ -220,13 +222,26 @@ def steps_to_threshold(rows: list[dict], threshold: float) -> int | None:
     return None
 
 
+def with_trained_delay(config: RunConfig, meta: dict) -> RunConfig:
+    """The config with the d a checkpoint's run planned with, where it said 0 (calibrate).
+
+    A policy is judged (and a run goes on) under the d it learned with; calibrating again
+    could pick another on a busier or faster machine.
+    """
+    trained = meta.get("delay_steps")
+    if config.delay_steps != 0 or trained is None:   # a fixed d, or an older checkpoint
+        return config
+    log.info("d = %d, the delay the checkpoint's run was calibrated to", trained)
+    return dataclasses.replace(config, delay_steps=int(trained))
+
+
 def evaluate(checkpoint: str | Path, episodes: int, output_dir: str | Path,
              seed: int = 123_456) -> dict:
     """Return, swing-up time and rotor deviation over N episodes (Table II) + a trajectory."""
     payload = load_checkpoint(checkpoint)
     config = from_dict(RunConfig, payload["config"])
     learner = Learner(config)
-    learner.load_payload(payload, with_replay=False)
+    config = with_trained_delay(config, learner.load_payload(payload, with_replay=False))
     agent = build_agent(config, learner)
     results = evaluate_episodes(config, agent, episodes, seed)
     per_episode = [dict(episode_metrics(r.states, config.task.period_s),
@@ -244,6 +259,9 @@ def evaluate(checkpoint: str | Path, episodes: int, output_dir: str | Path,
                                                     for e in per_episode]),
               "rotor_deviation_mean_rad": summarise([e["rotor_deviation_mean_rad"]
                                                      for e in per_episode]),
+              # how long it stays up after the swing-up: a policy that loses the pendulum
+              # and catches it after a full turn still has a short swing-up time
+              "upright_fraction": summarise([e["upright_fraction"] for e in per_episode]),
               "gaps": int(sum(e["gaps"] for e in per_episode)),
               "per_episode": per_episode}
     (out / "evaluation.json").write_text(json.dumps(report, indent=2, default=str))

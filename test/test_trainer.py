@@ -145,3 +145,26 @@ def test_a_fresh_run_leaves_no_checkpoint_of_the_run_it_replaces(tmp_path):
     latest = latest_checkpoint(tmp_path / "checkpoints")
     assert load_checkpoint(latest)["meta"]["step"] == summary["steps"] < 300
     assert len(list((tmp_path / "checkpoints").glob("*.pt"))) == 1
+
+
+def test_a_calibrated_run_resumes_and_is_evaluated_with_the_d_it_trained_with(tmp_path,
+                                                                            monkeypatch):
+    """delay_steps = 0 calibrates d once; a resume or an evaluation measuring again could
+    pick another d on a busier machine and judge the policy under a delay it never had."""
+    from rthcp_core import trainer
+    from rthcp_core.checkpoint import latest_checkpoint, load_checkpoint
+    calibrating = dataclasses.replace(TINY, delay_steps=0)
+    monkeypatch.setattr(trainer, "calibrated_delay", lambda *args, **kwargs: (1, []))
+    train(calibrating, tmp_path, progress=False)
+    latest = latest_checkpoint(tmp_path / "checkpoints")
+    assert load_checkpoint(latest)["meta"]["delay_steps"] == 1
+
+    def must_not_calibrate(*args, **kwargs):
+        raise AssertionError("calibrated again")
+    monkeypatch.setattr(trainer, "calibrated_delay", must_not_calibrate)
+    longer = dataclasses.replace(calibrating, schedule=dataclasses.replace(
+        calibrating.schedule, total_steps=400))
+    assert train(longer, tmp_path, progress=False)["delay_steps"] == 1
+    report = trainer.evaluate(latest_checkpoint(tmp_path / "checkpoints"), 1, tmp_path / "ev")
+    assert report["delay_steps"] == 1
+    assert 0.0 <= report["upright_fraction"]["mean"] <= 1.0
