@@ -78,6 +78,8 @@ def build_agent(config: RunConfig, learner: Learner | None = None) -> Agent:
         # (TD3's "plan" is one action)
         horizon = config.planner.horizon if planner is not None else 1
         delay, _ = calibrated_delay(measure, horizon, config.task.period_s)
+        if planner is not None and delay != pending_steps:
+            planner.warmup(delay)    # compiled for this d now, not inside the first episode
     return Agent(learner, controller, planner, delay, times, step_ref)
 
 

@@ -9,6 +9,7 @@ import pytest
 from rthcp_core import cli
 from rthcp_core.config import (ModelConfig, PlannerConfig, RunConfig, ScheduleConfig,
                                TaskConfig, TD3Config)
+from rthcp_core.planner import HybridPlanner
 from rthcp_core.trainer import evaluate, train
 from rthcp_core.twin import make_env
 
@@ -168,3 +169,19 @@ def test_a_calibrated_run_resumes_and_is_evaluated_with_the_d_it_trained_with(tm
     report = trainer.evaluate(latest_checkpoint(tmp_path / "checkpoints"), 1, tmp_path / "ev")
     assert report["delay_steps"] == 1
     assert 0.0 <= report["upright_fraction"]["mean"] <= 1.0
+
+
+def test_the_planner_is_warmed_up_for_the_calibrated_d(monkeypatch):
+    """The compiled planner compiles once per d: warmed up only for the d = 1 it measured
+    with, a calibrated d = 2 compiled again in the first training episode."""
+    from rthcp_core import trainer
+    warmed = []
+    original = HybridPlanner.warmup
+    monkeypatch.setattr(HybridPlanner, "warmup",
+                        lambda self, d: warmed.append(d) or original(self, d))
+    monkeypatch.setattr(trainer, "calibrated_delay", lambda *args, **kwargs: (2, []))
+    config = RunConfig(delay_steps=0, td3=TD3Config(hidden_sizes=[16, 16]),
+                       planner=PlannerConfig(population=20, policy_samples=4, elites=4,
+                                             torch_compile=False))
+    agent = trainer.build_agent(config)
+    assert agent.delay_steps == 2 and warmed == [1, 2]
