@@ -5,7 +5,9 @@ Every tick it reads one state, passes it through the rthcp_core SafetyLayer, pub
 the voltage the safety layer allows. /furuta/command is written to the device on arrival (a
 command computed from state k is held from then until the next, the time model of the
 delay-MDP runner). Safety: clamp/refuse beyond V_max, rotor or velocity limit -> 0 V and the
-episode terminates, no command for more than ``safety.command_timeout_ticks`` -> 0 V.
+episode terminates, no command for more than ``safety.command_timeout_ticks`` -> 0 V. A tick
+that raises (a fatal DeviceError: firmware of another protocol version) -> 0 V, /diagnostics
+at ERROR with the error (``tick_error``), and the node ends with exit status 1.
 
 Ticks: ``sim`` steps the twin from a dedicated thread on a wall-clock schedule
 (time.monotonic, sleep until the next period; rclpy timers jitter by milliseconds under
@@ -115,8 +117,7 @@ class BridgeNode(Node):
         sys.setswitchinterval(0.0005)   # the tick thread must get the GIL back quickly
         # the executor thread (this one) and the tick thread inherit it
         self.realtime = common.set_realtime(self, self.params.realtime_priority)
-        self._thread = threading.Thread(target=self._loop, name="bridge-tick", daemon=True)
-        self._thread.start()
+        self._thread = common.start_worker(self, self._loop, "bridge-tick")
         self.get_logger().info(f"bridge ready: backend {self.params.backend}, dt "
                                f"{self.period_s} s, V_max {self.safety_config.max_voltage_v} V")
 
@@ -163,6 +164,16 @@ class BridgeNode(Node):
     # ---------------------------------------------------------------- tick thread
 
     def _loop(self) -> None:
+        """The tick thread (common.start_worker): on any error the motor gets 0 V, /diagnostics
+        says ERROR with the error, and the exception ends the node (status 1)."""
+        try:
+            self._run_ticks()
+        except Exception as err:  # noqa: BLE001 - the motor must see 0 V, then the node ends
+            self.tick_error = f"{type(err).__name__}: {err}"
+            self._zero()
+            raise
+
+    def _run_ticks(self) -> None:
         sim = self.params.backend == "sim"
         wanted = self.params.wait_for_subscribers
         if wanted:
@@ -175,25 +186,19 @@ class BridgeNode(Node):
                 with self._lock:
                     self.backend.reset(self._episode_seed(0))
         next_s = time.monotonic()
-        try:
-            while not self._stop.is_set():
-                if sim:
-                    delay = next_s - time.monotonic()
-                    if delay > 0:
-                        time.sleep(delay)
-                    wake = time.monotonic()
-                    if wake - next_s > self.period_s:   # overrun: restart the schedule
-                        next_s = wake
-                    next_s += self.period_s
-                    self.jitter.tick(wake)
-                    self._tick_once(0.0, wake)
-                else:
-                    self._tick_once(0.1, None)
-        except Exception as err:  # noqa: BLE001 - the motor must see 0 V, then the node ends
-            self.tick_error = f"{type(err).__name__}: {err}"
-            self.get_logger().error(f"tick thread failed: {self.tick_error}")
-            self._zero()
-            raise
+        while not self._stop.is_set():
+            if sim:
+                delay = next_s - time.monotonic()
+                if delay > 0:
+                    time.sleep(delay)
+                wake = time.monotonic()
+                if wake - next_s > self.period_s:   # overrun: restart the schedule
+                    next_s = wake
+                next_s += self.period_s
+                self.jitter.tick(wake)
+                self._tick_once(0.0, wake)
+            else:
+                self._tick_once(0.1, None)
 
     def _tick_once(self, timeout_s: float, wake_s: float | None) -> None:
         with self._lock:

@@ -5,6 +5,8 @@ dataclass and the RunConfig sections it uses as dotted names (``task.max_voltage
 the dataclass field comments as descriptions. ``run_config`` names a RunConfig YAML shared
 by the nodes; its values become the defaults that ``--params-file`` / ``-p`` override. An
 invalid or unknown parameter makes the node exit (status 2) with the parameter and value.
+A worker thread that dies (``start_worker``) ends the node with status 1
+(``EXIT_WORKER_FAILED``), its error logged: a node whose work stopped must not look alive.
 """
 from __future__ import annotations
 
@@ -13,7 +15,9 @@ import gc
 import os
 import signal
 import sys
+import threading
 import time
+import traceback
 from typing import Any, Callable, Mapping, Sequence
 
 import rclpy
@@ -232,10 +236,76 @@ def _interrupt(signum, frame) -> None:
     raise KeyboardInterrupt
 
 
+EXIT_INVALID_PARAMETER = 2
+EXIT_WORKER_FAILED = 1
+
+
+class ExitRequest:
+    """A node's request, from any thread, that ``run_node`` stop spinning and end the process
+    with ``status``; the first request wins. ``run_node`` then runs the node's ``close()``
+    (motor to 0 V, final records) as on Ctrl-C."""
+
+    def __init__(self) -> None:
+        self._lock = threading.Lock()
+        self._event = threading.Event()
+        self._wake: Callable[[], None] | None = None
+        self.status = 0
+        self.reason = ""
+
+    @property
+    def requested(self) -> bool:
+        return self._event.is_set()
+
+    def request(self, status: int, reason: str) -> None:
+        with self._lock:
+            if self._event.is_set():
+                return
+            self.status, self.reason = int(status), reason
+            self._event.set()
+            wake = self._wake
+        if wake is not None:
+            wake()
+
+    def attach(self, wake: Callable[[], None]) -> None:
+        """``wake`` (a guard condition's trigger) interrupts the executor's wait."""
+        with self._lock:
+            self._wake = wake
+
+
+def exit_request(node: Node) -> ExitRequest:
+    """The node's ExitRequest (created on first use)."""
+    request = getattr(node, "_rthcp_exit_request", None)
+    if request is None:
+        request = ExitRequest()
+        node._rthcp_exit_request = request
+    return request
+
+
+def start_worker(node: Node, target: Callable[[], None], name: str) -> threading.Thread:
+    """Start a daemon thread running ``target``; an exception escaping it is logged with its
+    traceback and ends the node (EXIT_WORKER_FAILED), instead of a live process whose work
+    silently stopped. ``target`` does its own cleanup (the bridge zeroes the motor) first."""
+    def run() -> None:
+        try:
+            target()
+        except BaseException as err:  # noqa: BLE001 - reported, and the node ends
+            reason = f"{name} thread failed: {type(err).__name__}: {err}"
+            try:
+                node.get_logger().fatal(f"{reason}\n{traceback.format_exc()}")
+            except Exception:  # noqa: BLE001 - logging after shutdown: stderr still works
+                print(reason, file=sys.stderr, flush=True)
+            exit_request(node).request(EXIT_WORKER_FAILED, reason)
+
+    thread = threading.Thread(target=run, name=name, daemon=True)
+    thread.start()
+    return thread
+
+
 def run_node(prog: str, summary: str, params_cls: type, run_sections: Sequence[str],
              factory: Callable[[], Node], argv: list[str] | None = None,
              threads: int = 1, extra_sections: Mapping[str, type] | None = None) -> int:
-    """rclpy init, build the node, spin until Ctrl-C / SIGTERM, clean up; returns the status.
+    """rclpy init, build the node, spin until Ctrl-C / SIGTERM or the node's ExitRequest
+    (a dead worker: status 1), clean up (``node.close()``); returns the status.
 
     ``--help`` (before ``--ros-args``) lists the parameters and exits without ROS.
     """
@@ -253,14 +323,22 @@ def run_node(prog: str, summary: str, params_cls: type, run_sections: Sequence[s
     status = 0
     try:
         node = factory()
+        request = exit_request(node)
+        # a no-op callback: triggering it makes spin_once return, so the request is seen
+        request.attach(node.create_guard_condition(lambda: None).trigger)
         gc.freeze()   # start-up objects (torch, messages) never scanned again: short GC pauses
         executor = (SingleThreadedExecutor() if threads <= 1
                     else MultiThreadedExecutor(num_threads=threads))
         executor.add_node(node)
-        executor.spin()
+        while rclpy.ok() and not request.requested:   # what executor.spin() loops on
+            executor.spin_once()
+        if request.requested:
+            status = request.status
+            print(f"{prog}: ending with status {status}: {request.reason}", file=sys.stderr,
+                  flush=True)
     except ConfigError as err:
         print(f"{prog}: invalid parameter: {err}", file=sys.stderr, flush=True)
-        status = 2
+        status = EXIT_INVALID_PARAMETER
     except (KeyboardInterrupt, ExternalShutdownException):
         pass
     finally:

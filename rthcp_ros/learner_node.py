@@ -87,8 +87,8 @@ class LearnerNode(Node):
                                                     common.CHECKPOINT_QOS)
         self.diagnostics = common.Diagnostics(self, p.diagnostics_period_s, self.collect)
         self._stop = threading.Event()
-        self._thread = threading.Thread(target=self._work, name="learner-worker", daemon=True)
-        self._thread.start()
+        # an error outside one poll (a checkpoint that cannot be written) ends the node
+        self._thread = common.start_worker(self, self._work, "learner-worker")
         self.get_logger().info(f"learner watching {self.bag_root}, checkpoints in "
                                f"{self.checkpoint_dir}, nice +{p.nice}")
 

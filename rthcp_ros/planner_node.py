@@ -121,10 +121,10 @@ class PlannerNode(Node):
                                  common.CHECKPOINT_QOS)
         self.diagnostics = common.Diagnostics(self, self.params.diagnostics_period_s,
                                               self.collect)
-        self._worker = threading.Thread(target=self._work, name="planner-worker", daemon=True)
-        self._loader = threading.Thread(target=self._load, name="planner-loader", daemon=True)
-        self._worker.start()
-        self._loader.start()
+        # a worker or loader dying (an error outside one decision) ends the node: a planner
+        # that no longer plans, or no longer takes new weights, must not look healthy
+        self._worker = common.start_worker(self, self._work, "planner-worker")
+        self._loader = common.start_worker(self, self._load, "planner-loader")
 
     # ---------------------------------------------------------------- start-up
 

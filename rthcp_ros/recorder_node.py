@@ -73,9 +73,9 @@ class RecorderNode(Node):
         self.bad_episode_records = 0
         self._subscribed: set[str] = set()
         self._stop = threading.Event()
-        self._thread = threading.Thread(target=self._write_loop, name="recorder-writer",
-                                        daemon=True)
-        self._thread.start()
+        # a write that fails (disk full, directory gone) ends the node, instead of a recorder
+        # that still receives and counts while nothing reaches the bag
+        self._thread = common.start_worker(self, self._write_loop, "recorder-writer")
         for topic in p.topics:
             if topic in KNOWN_TYPES:
                 self._subscribe(topic, KNOWN_TYPES[topic], common.QOS_BY_TOPIC[topic])
@@ -167,9 +167,13 @@ class RecorderNode(Node):
 
     def close(self) -> None:
         self._stop.set()
-        self._queue.put(None)             # after everything received (callbacks stopped)
-        self._thread.join(timeout=10.0)
-        self.writer.close()
+        if self._thread.is_alive():       # a dead writer drains nothing: put() could block
+            self._queue.put(None)         # after everything received (callbacks stopped)
+            self._thread.join(timeout=10.0)
+        try:
+            self.writer.close()
+        except Exception as err:  # noqa: BLE001 - the cause is logged; the summary follows
+            self.get_logger().error(f"closing the bag failed: {type(err).__name__}: {err}")
         print("SUMMARY " + json.dumps({"node": "recorder", **self.values()}), flush=True)
 
 

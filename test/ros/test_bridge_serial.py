@@ -131,3 +131,35 @@ def test_bridge_serial_end_to_end(graph, probe):
     assert summary["ticks"] + summary["serial_pending"] == summary["serial_states"], summary
     assert summary["serial_states"] > 100 and summary["safety_tripped"] == "none", summary
     assert summary["serial_polled_reads"] > 0, summary   # config/bridge.yaml polls 1 ms
+
+
+def test_bridge_serial_fatal_device_error_ends_the_node(graph, probe):
+    """Reflashed while unplugged: after the replug the firmware speaks another protocol
+    version, a DeviceError no retry can fix. The tick thread dies; the node must not linger
+    with a dead loop: 0 V, the error in its log, exit status 1 (common.EXIT_WORKER_FAILED)."""
+    from rthcp_core import protocol as proto
+    from rthcp_ros import common
+
+    emulator = FirmwareEmulator(seed=0, faults=FaultInjection()).start()
+    try:
+        bridge = graph.start(
+            "bridge", "backend:=serial", f"serial.port:={emulator.port}",
+            "serial.reconnect_backoff_max_s:=0.2", "realtime_priority:=0",
+            "diagnostics_period_s:=0.25")
+        assert graph.wait_log("bridge", "bridge ready", 60), bridge.log()[-3000:]
+        assert probe.wait_for(lambda: probe.diag("bridge", "serial_connected") == "true", 30,
+                              graph), (probe.diagnostics.get("bridge"), bridge.log()[-2000:])
+        hello = emulator.hello
+        emulator.hello = proto.Hello(proto.PROTOCOL_VERSION + 1, hello.firmware_name,
+                                     hello.firmware_version)
+        emulator.disconnect(0.3)
+        bridge.popen.wait(timeout=30)
+        assert bridge.popen.returncode == common.EXIT_WORKER_FAILED, bridge.log()[-3000:]
+        assert emulator.output_voltage_v == 0.0
+    finally:
+        emulator.stop()
+    log = bridge.log()
+    assert "bridge-tick thread failed: ProtocolVersionError" in log, log[-3000:]
+    assert "bridge: ending with status 1" in log, log[-3000:]
+    summary = graph.stop("bridge")          # already ended: reads its SUMMARY line
+    assert summary["tick_error"].startswith("ProtocolVersionError"), summary
