@@ -378,9 +378,11 @@ class BridgeNode(Node):
     #: SerialBackend.diagnostics() keys reported as ``serial_<key>``
     SERIAL_KEYS = ("phase", "connected", "firmware", "states", "pending", "seq_gaps",
                    "missed_ticks", "outage_missed_ticks", "seq_resets", "duplicate_states",
-                   "outages", "stalls", "stall_recoveries", "reconnects", "device_restarts",
-                   "writes_dropped", "watchdog_states", "polled_reads", "outage_s_current",
-                   "outage_s_total", "outage_cause", "last_error", "last_fault")
+                   "outages", "stalls", "stall_recoveries", "reconnect_attempts", "reconnects",
+                   "device_restarts", "commands", "writes_dropped", "watchdog_states",
+                   "states_before_handshake", "unexpected_messages", "polled_reads",
+                   "outage_s_current", "outage_s_total", "outage_cause", "last_error",
+                   "last_fault")
 
     def serial_values(self) -> dict:
         diag = self.backend.diagnostics()

@@ -113,6 +113,10 @@ def test_bridge_serial_end_to_end(graph, probe):
         assert diag["serial_outages"] == 1 and diag["serial_outage_s_total"] > 0.3, diag
         assert diag["serial_outage_missed_ticks"] >= 20 and diag["serial_outage_cause"], diag
         assert diag["serial_connected"] == "true" and diag["serial_parser_errors"] == 0, diag
+        # the counters SerialBackend.diagnostics() has beside those: all on /diagnostics
+        assert diag["serial_reconnect_attempts"] >= diag["serial_reconnects"], diag
+        assert diag["serial_commands"] > 0 and diag["serial_unexpected_messages"] == 0, diag
+        assert diag["serial_states_before_handshake"] >= 0, diag
 
         # commands flow again after the replug; then they stop with VOLTS held ...
         assert probe.wait_for(lambda: emulator.output_voltage_v == VOLTS
