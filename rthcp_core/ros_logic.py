@@ -579,7 +579,7 @@ class RecorderParams:
         "/furuta/joint_states", "/furuta/command", "/rthcp/plan", "/rthcp/episode",
         "/rthcp/checkpoint", "/diagnostics"])  # topics recorded (known types only)
     max_bag_duration_s: float = 30.0     # close a split after this long (0 = never)
-    split_on_episode: bool = True        # also close a split at every episode end
+    split_on_episode: bool = True        # also split just before each episode start record
     chunk_duration_s: float = 1.0        # a crash loses at most about this much data
     diagnostics_period_s: float = 1.0    # /diagnostics publication period
 
