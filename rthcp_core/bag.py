@@ -11,6 +11,7 @@ closes, so it always describes complete files only.
 """
 from __future__ import annotations
 
+import fcntl
 import functools
 import json
 import math
@@ -348,6 +349,12 @@ class _OpenSplit:
         self.path = path
         self.stream = open(path, "xb")
         try:
+            # held until the file is closed (or the process dies): a reader can tell a split
+            # still being written from one a crashed writer left (list_splits)
+            fcntl.flock(self.stream.fileno(), fcntl.LOCK_EX | fcntl.LOCK_NB)
+        except OSError:   # no flock on this filesystem: readers fall back to the file's age
+            pass
+        try:
             try:
                 self.writer = Writer(self.stream, compression=CompressionType.ZSTD)
             except Exception:  # zstandard missing on this install: write uncompressed chunks
@@ -652,13 +659,38 @@ def read_metadata(directory: os.PathLike | str) -> dict | None:
     return info
 
 
+def _being_written(path: Path) -> bool:
+    """Whether a live BagWriter holds the split's lock. False also where nothing can tell
+    (no flock here, or a writer that takes none, like ``ros2 bag record``)."""
+    try:
+        with open(path, "rb") as stream:
+            try:
+                fcntl.flock(stream.fileno(), fcntl.LOCK_SH | fcntl.LOCK_NB)
+            except BlockingIOError:
+                return True
+            except OSError:
+                return False
+            fcntl.flock(stream.fileno(), fcntl.LOCK_UN)
+    except OSError:
+        return False
+    return False
+
+
 def list_closed_splits(directory: os.PathLike | str,
                        stale_after_s: float | None = None) -> list[Path]:
-    """The bag's finished mcap files, oldest first.
+    """The bag's finished mcap files, oldest first (``list_splits`` without the flags)."""
+    return [path for path, _ in list_splits(directory, stale_after_s)]
+
+
+def list_splits(directory: os.PathLike | str,
+                stale_after_s: float | None = None) -> list[tuple[Path, bool]]:
+    """The bag's finished mcap files, oldest first, each with whether it is stale.
 
     A split is finished when metadata.yaml lists it or a newer split exists (how a running
-    ``ros2 bag record`` looks). With ``stale_after_s``, the newest unlisted split also counts
-    once unmodified that long (its writer died), so the learner reads what a crash left.
+    ``ros2 bag record`` looks). With ``stale_after_s``, the newest unlisted split also counts,
+    flagged stale, once unmodified that long and not locked by a live BagWriter (its writer
+    died), so the learner reads what a crash left: it ends early, read it with
+    ``read_split_safely(..., keep_partial=True)``.
     """
     directory = Path(directory)
     if not directory.is_dir():
@@ -667,14 +699,15 @@ def list_closed_splits(directory: os.PathLike | str,
                    key=_split_sort_key)
     info = read_metadata(directory)
     listed = {Path(p).name for p in (info or {}).get("relative_file_paths") or []}
-    closed = [p for i, p in enumerate(files) if p.name in listed or i < len(files) - 1]
-    if files and files[-1] not in closed and stale_after_s is not None:
+    closed = [(p, False) for i, p in enumerate(files)
+              if p.name in listed or i < len(files) - 1]
+    if files and files[-1].name not in listed and stale_after_s is not None:
         try:
             age_s = time.time() - files[-1].stat().st_mtime
         except OSError:
             age_s = 0.0
-        if age_s >= stale_after_s:
-            closed.append(files[-1])
+        if age_s >= stale_after_s and not _being_written(files[-1]):
+            closed.append((files[-1], True))
     return closed
 
 

@@ -412,6 +412,7 @@ class EpisodeData:
     transitions: list
     episode_return: float
     missing_ticks: int           # ticks expected from the records but not in the bag
+    truncated: bool = False      # no end record: cut short by a recorder crash (close_open)
 
 
 class TransitionBuilder:
@@ -465,6 +466,25 @@ class TransitionBuilder:
         self._forget_old()
         return out
 
+    def close_open(self, until_ns: int) -> list[EpisodeData]:
+        """Episodes started by ``until_ns`` whose end record never came and never will (the
+        recorder died at ``until_ns``): emitted truncated (not terminated) with their states
+        up to ``until_ns``, so they neither pin later states in memory nor are lost."""
+        out: list[EpisodeData] = []
+        start_stamps = sorted(ev.stamp_ns for ev in self._starts.values())
+        for number in sorted(self._starts):
+            start = self._starts[number]
+            key = (number, start.stamp_ns)
+            if key in self._done or number in self._ends or start.stamp_ns > until_ns:
+                continue
+            # never into the next episode, whose start record did come
+            cap = min([s for s in start_stamps if s > start.stamp_ns] + [until_ns + 1])
+            stamps = sorted(s for s in self._samples if start.stamp_ns <= s < cap)
+            self._done.add(key)
+            out.append(self._episode(start, None, stamps, len(stamps)))
+        self._forget_old()
+        return out
+
     def _episode(self, start, end, stamps: list[int], expected: int) -> EpisodeData:
         episode_id = self._next_id
         self._next_id += 1
@@ -475,13 +495,15 @@ class TransitionBuilder:
                 continue
             action = float(np.clip(s1.applied_voltage_v / self.task.max_voltage_v, -1, 1))
             reward = float(task_fn.reward(s1.state, action))
-            terminated = bool(end.terminated and after == end.stamp_ns)
+            terminated = bool(end is not None and end.terminated and after == end.stamp_ns)
             transitions.append(Transition(s0.state, action, reward, s1.state, terminated,
                                           episode_id))
-        return EpisodeData(episode=end.episode, evaluation=bool(start.evaluation),
-                           terminated=bool(end.terminated), transitions=transitions,
+        return EpisodeData(episode=start.episode, evaluation=bool(start.evaluation),
+                           terminated=bool(end is not None and end.terminated),
+                           transitions=transitions,
                            episode_return=float(sum(t.reward for t in transitions)),
-                           missing_ticks=max(0, expected - len(stamps)))
+                           missing_ticks=max(0, expected - len(stamps)),
+                           truncated=end is None)
 
     def _forget_old(self) -> None:
         """Drop samples no open episode can still claim (keeps memory bounded)."""

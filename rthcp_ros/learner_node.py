@@ -6,7 +6,11 @@ from each, and cuts transitions with rthcp_core.ros_logic.TransitionBuilder (nev
 reset). Each new transition is followed by ``Learner.after_step`` (TD3 on real data), each
 finished episode by ``Learner.between_episodes`` (model refit, imagination). New weights
 are written atomically (rthcp_core.checkpoint) and announced on /rthcp/checkpoint as JSON
-{path, version, step}. A truncated or corrupt split is skipped with a warning naming it.
+{path, version, step}. A truncated or corrupt split is skipped with a warning naming it,
+except the one a crashed recorder left (unlisted, untouched for ``stale_split_s`` and not
+locked by a live writer, bag.list_splits): its complete chunks are learned from, the episode
+it leaves open closed truncated (TransitionBuilder.close_open), and the recovery logged and
+counted (``splits_recovered``, ``messages_recovered``). No split is read twice.
 
 Restart: the newest loadable checkpoint gives the networks and the list of splits already
 learned from; those are read again only to refill the replay buffer (no updates), later
@@ -27,8 +31,8 @@ import torch
 from rclpy.node import Node
 from std_msgs.msg import String
 
-from rthcp_core.bag import BagError, decode_episode_event, decode_joint_state, \
-    list_closed_splits, read_split_safely
+from rthcp_core.bag import BagError, decode_episode_event, decode_joint_state, list_splits, \
+    read_split_safely
 from rthcp_core.checkpoint import checkpoint_path, list_checkpoints, load_latest_checkpoint, \
     save_checkpoint
 from rthcp_core.ros_logic import LearnerParams, TransitionBuilder, joint_state_sample
@@ -72,6 +76,8 @@ class LearnerNode(Node):
         self.learned: set[str] = set()       # splits whose data the networks have seen
         self.replay_only: set[str] = set()   # from the checkpoint: refill, do not update
         self.splits_skipped = 0
+        self.splits_recovered = 0            # crash-left splits read as far as they go
+        self.messages_recovered = 0
         self.states_refused = 0
         self.episodes = 0
         self.last_return = {"train": float("nan"), "eval": float("nan")}
@@ -121,48 +127,64 @@ class LearnerNode(Node):
             if not progressed:
                 self._stop.wait(self.params.poll_period_s)
 
-    def _new_splits(self) -> list[Path]:
+    def _new_splits(self) -> list[tuple[Path, bool]]:
+        """(split, stale) not read yet; stale: left unfinished by a recorder that died."""
         splits = []
         for bag in bag_directories(self.bag_root):
             try:
-                splits += list_closed_splits(bag, stale_after_s=self.params.stale_split_s)
+                splits += list_splits(bag, stale_after_s=self.params.stale_split_s)
             except BagError as err:
                 self.get_logger().warning(f"cannot list {bag}: {err}",
                                           throttle_duration_sec=10.0)
-        return [s for s in splits if str(s.resolve()) not in self.processed]
+        return [(s, stale) for s, stale in splits if str(s.resolve()) not in self.processed]
 
     def _poll_once(self) -> bool:
         splits = self._new_splits()
-        for split in splits:
+        for split, stale in splits:
             if self._stop.is_set():
                 return True
             key = str(split.resolve())
-            self.processed.add(key)
-            messages, warning = read_split_safely(split, topics=TOPICS)
-            if warning:
+            self.processed.add(key)             # never read again, whatever it held
+            # a crash-left split ends early by nature: keep its complete chunks
+            messages, warning = read_split_safely(split, topics=TOPICS, keep_partial=stale)
+            if warning and not stale:
                 self.splits_skipped += 1
                 self.get_logger().warning(warning)
                 continue
-            self._ingest(messages)
+            newest_ns = self._ingest(messages)
             replaying = key in self.replay_only
             self.learned.add(key)
-            for episode in self.builder.pop_finished():
+            episodes = self.builder.pop_finished()
+            if stale:   # its writer is gone: the episodes it leaves open end here
+                episodes += self.builder.close_open(newest_ns)
+                self.splits_recovered += 1
+                self.messages_recovered += len(messages)
+                self.get_logger().warning(
+                    f"{split}: left unfinished by a recorder that died; recovered "
+                    f"{len(messages)} messages, {sum(len(e.transitions) for e in episodes)} "
+                    f"transitions ({sum(e.truncated for e in episodes)} episodes cut short)"
+                    + (f" [{warning}]" if warning else ""))
+            for episode in episodes:
                 self._learn_episode(episode, update=not replaying)
         return bool(splits)
 
-    def _ingest(self, messages) -> None:
+    def _ingest(self, messages) -> int:
+        """Feed the builder; returns the newest joint state stamp (0 if none)."""
+        newest_ns = 0
         for topic, _, cdr in messages:
             try:
                 if topic == common.JOINT_STATES:
                     stamp_ns, names, position, velocity, effort = decode_joint_state(cdr)
                     self.builder.add_sample(joint_state_sample(stamp_ns, names, position,
                                                                velocity, effort))
+                    newest_ns = max(newest_ns, stamp_ns)
                 else:
                     self.builder.add_event(decode_episode_event(cdr))
             except InvalidInput as err:
                 self.states_refused += 1
                 self.get_logger().warning(f"refused recorded {topic} message: {err}",
                                           throttle_duration_sec=5.0)
+        return newest_ns
 
     def _learn_episode(self, episode, update: bool) -> None:
         learner = self.learner
@@ -174,6 +196,8 @@ class LearnerNode(Node):
         if not update:
             return
         learner.between_episodes(len(learner.real))
+        if episode.truncated:   # a partial return is no episode's return: not logged as one
+            return
         self.episodes += 1
         kind = "eval" if episode.evaluation else "train"
         self.last_return[kind] = episode.episode_return
@@ -228,6 +252,8 @@ class LearnerNode(Node):
                 "version": s.version, "checkpoint_version": self.announced_version,
                 "episodes": self.episodes, "splits_read": len(self.processed),
                 "splits_skipped": self.splits_skipped, "states_refused": self.states_refused,
+                "splits_recovered": self.splits_recovered,
+                "messages_recovered": self.messages_recovered,
                 "last_train_return": self.last_return["train"],
                 "last_eval_return": self.last_return["eval"],
                 "best_eval_return": self.best_eval_return}

@@ -5,6 +5,7 @@ import re
 import subprocess
 import sys
 import textwrap
+import time
 from pathlib import Path
 
 import numpy as np
@@ -18,7 +19,8 @@ from rthcp_core import bag
 from rthcp_core.bag import (EPISODE_TOPIC, BagError, BagWriter, EpisodeEvent, JointStateFrame,
                             decode, decode_episode_event, decode_joint_state, encode,
                             encode_episode_event, encode_joint_state, list_closed_splits,
-                            message, qos_profile_yaml, read_messages, read_split_safely)
+                            list_splits, message, qos_profile_yaml, read_messages,
+                            read_split_safely)
 from rthcp_core.validation import InvalidInput
 
 JS = "/furuta/joint_states"
@@ -363,3 +365,48 @@ def test_empty_bag_and_late_topic_are_valid_rosbag2(tmp_path):
                      T0_NS + 1)
     with Reader(directory) as reader:
         assert {c.topic: c.msgcount for c in reader.connections} == {JS: 1, "/diagnostics": 1}
+
+
+LIVE_SCRIPT = textwrap.dedent("""
+    import sys, time
+    from rthcp_core.bag import BagWriter, encode_joint_state
+    writer = BagWriter(sys.argv[1], {"/furuta/joint_states": "sensor_msgs/msg/JointState"})
+    t = 1_700_000_000_000_000_000
+    writer.write("/furuta/joint_states", encode_joint_state(t, ["rotor", "pendulum"],
+                 [0.0, 0.0], [0.0, 0.0], [0.0, 0.0]), t)
+    writer.flush_if_due(t + 2_000_000_000)
+    print("written", flush=True)
+    time.sleep(60)   # a live recorder with nothing to record: its split stops changing
+""")
+
+
+def test_a_quiet_split_of_a_live_writer_is_never_stale_a_killed_ones_is(tmp_path):
+    """Age alone cannot tell a dead writer from a live one that has nothing to write; the
+    learner must never read a split that is still growing (it would miss the rest)."""
+    directory = tmp_path / "live"
+    proc = subprocess.Popen([sys.executable, "-c", LIVE_SCRIPT, str(directory)],
+                            stdout=subprocess.PIPE, text=True, cwd=REPO,
+                            env={**os.environ, "PYTHONPATH": str(REPO)})
+    try:
+        assert proc.stdout.readline().strip() == "written"
+        (path,) = directory.glob("*.mcap")
+        old = time.time() - 3600
+        os.utime(path, (old, old))
+        assert list_splits(directory, stale_after_s=1.0) == []   # locked by its writer
+    finally:
+        proc.kill()
+        proc.wait()
+    assert list_splits(directory, stale_after_s=1.0) == [(path, True)]
+    assert list_splits(directory) == []
+    messages, warning = read_split_safely(path, keep_partial=True)
+    assert len(messages) == 1 and warning is not None
+
+
+def test_an_open_split_in_this_process_is_not_stale_either(tmp_path):
+    writer = BagWriter(tmp_path / "own", topics(), chunk_duration_s=1.0)
+    writer.write(JS, joint_state(0), T0_NS)
+    writer.flush_if_due(T0_NS + 2 * 10**9)
+    path = writer.current_file
+    assert list_splits(tmp_path / "own", stale_after_s=0.0) == []
+    writer.close()
+    assert list_splits(tmp_path / "own", stale_after_s=0.0) == [(path, False)]   # listed

@@ -283,6 +283,32 @@ def test_first_state_recorded_before_its_start_record_in_the_previous_split_is_k
     assert len(builder._samples) <= 51
 
 
+def test_an_episode_a_recorder_crash_left_open_is_closed_truncated_and_frees_memory():
+    # the crash-left split holds episode 0's and 1's starts and 6 states, no end record;
+    # episode 2 began after the crash (another bag): left open. Nothing is emitted twice
+    builder = TransitionBuilder(TaskConfig())
+    builder.add_event(EpisodeEvent("start", 0, 0, T0, evaluation=True))
+    for k in range(6):
+        builder.add_sample(_sample(k, [0.1 * k, 0, 0, 0], 1.0))
+    assert builder.pop_finished() == []                         # waits for an end record
+    builder.add_event(EpisodeEvent("start", 1, 4, T0 + 4 * DT_NS))   # cap: ticks 0..3
+    builder.add_event(EpisodeEvent("start", 2, 9, T0 + 9 * DT_NS))   # after the crash
+    episode, later = builder.close_open(until_ns=T0 + 5 * DT_NS)
+    assert episode.episode == 0 and episode.truncated and episode.evaluation
+    assert not episode.terminated and len(episode.transitions) == 3
+    assert not any(t.terminated for t in episode.transitions)  # cut, not a terminal state
+    assert later.episode == 1 and len(later.transitions) == 1   # states 4, 5
+    assert builder.close_open(until_ns=T0 + 5 * DT_NS) == []    # each emitted once
+    builder.add_event(EpisodeEvent("start", 0, 0, T0))          # a latched re-delivery
+    builder.add_event(EpisodeEvent("end", 0, 6, T0 + 6 * DT_NS))
+    assert builder.pop_finished() == []                         # already emitted
+    builder.add_event(EpisodeEvent("end", 2, 70, T0 + 70 * DT_NS))
+    for k in range(9, 80):                                      # nothing open pins states
+        builder.add_sample(_sample(k, [0, 0, 0, 0], 0.0))
+        builder.pop_finished()
+    assert len(builder._samples) <= 51
+
+
 # --------------------------------------------------------------------------- parameters
 
 @pytest.mark.parametrize("cls, values, name", [

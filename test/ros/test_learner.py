@@ -1,6 +1,6 @@
-"""The learner as a real process: learns from closed splits, skips a truncated mcap with a
-warning naming it, announces checkpoints the planner loads, and resumes after a crash while
-the planner keeps its weights."""
+"""The learner as a real process: learns from closed splits, skips a damaged closed mcap
+with a warning naming it, learns what a crashed recorder's last split holds, announces
+checkpoints the planner loads, and resumes after a crash while the planner keeps its weights."""
 from __future__ import annotations
 
 import os
@@ -10,7 +10,7 @@ from pathlib import Path
 import numpy as np
 
 from rthcp_core.bag import EPISODE_TOPIC, EPISODE_TYPE, JOINT_STATE_TYPE, BagWriter, \
-    EpisodeEvent, encode_episode_event, encode_joint_state
+    EpisodeEvent, encode_episode_event, encode_joint_state, read_split_safely
 from rthcp_core.checkpoint import list_checkpoints
 from rthcp_core.config import RunConfig
 from rthcp_core.ros_logic import joint_state_fields
@@ -56,18 +56,28 @@ def write_bag(directory: Path, episodes: range, t0_ns: int, seed: int) -> int:
     return transitions
 
 
-def test_learner_skips_a_truncated_split_announces_and_resumes(graph, probe, tmp_path):
+def test_learner_skips_a_damaged_split_recovers_a_crash_left_one_and_resumes(graph, probe,
+                                                                              tmp_path):
     bags = tmp_path / "bags"
     expected = write_bag(bags / "run_a", range(3), 1_700_000_000 * 10**9, seed=1)
-    # a recorder killed mid-write: its newest split is cut short and never listed
+    # a recorder killed mid-write in episode 1: its newest split is cut short (the complete
+    # chunks stay, the end record is lost), never listed, untouched since, lock released
     crashed = bags / "run_b"
-    write_bag(crashed, range(1), 1_700_000_100 * 10**9, seed=2)
-    good = crashed / "run_b_0.mcap"
+    expected += write_bag(crashed, range(1), 1_700_000_100 * 10**9, seed=2)
+    write_bag(tmp_path / "source", range(1, 2), 1_700_000_100 * 10**9 + TICKS * DT_NS, seed=4)
+    full = (tmp_path / "source" / "source_0.mcap").read_bytes()
     cut = crashed / "run_b_1.mcap"
-    cut.write_bytes(good.read_bytes()[: good.stat().st_size // 2])
+    cut.write_bytes(full[: len(full) // 2])
     old = time.time() - 60
     os.utime(cut, (old, old))
-    expected += TICKS - 1
+    kept, _ = read_split_safely(cut, keep_partial=True)
+    recovered = sum(topic == "/furuta/joint_states" for topic, _, _ in kept) - 1
+    assert 0 < recovered < TICKS - 1
+    expected += recovered
+    # a listed (closed) split damaged on disk: skipped with a warning naming it
+    write_bag(bags / "run_d", range(9, 10), 1_700_000_300 * 10**9, seed=5)
+    damaged = bags / "run_d" / "run_d_0.mcap"
+    damaged.write_bytes(damaged.read_bytes()[: damaged.stat().st_size // 2])
     ckpts = tmp_path / "ckpt"
     args = (f"bag_dir:={bags}", f"checkpoint_dir:={ckpts}", *SMALL)
 
@@ -76,8 +86,12 @@ def test_learner_skips_a_truncated_split_announces_and_resumes(graph, probe, tmp
     graph.start("learner", *args)
     assert graph.wait_log("learner", "skipping damaged bag file"), \
         graph.procs["learner"].log()[-3000:]
+    assert graph.wait_log("learner", "left unfinished by a recorder that died"), \
+        graph.procs["learner"].log()[-3000:]
     log = graph.procs["learner"].log()
-    assert str(cut) in log and "WARN" in log
+    assert str(damaged) in log and "WARN" in log
+    assert f"{cut}: left unfinished by a recorder that died; recovered {len(kept)} messages, " \
+        f"{recovered} transitions (1 episodes cut short)" in log, log[-3000:]
     assert probe.wait_for(lambda: probe.diag("learner", "real_transitions") == expected
                           and probe.diag("learner", "td3_updates", 0) > 0
                           and probe.diag("learner", "checkpoint_version", -1) > 0, 90, graph)
@@ -99,16 +113,20 @@ def test_learner_skips_a_truncated_split_announces_and_resumes(graph, probe, tmp
     graph.start("learner", *args, name="learner2")
     assert graph.wait_log("learner2", "resumed from"), graph.procs["learner2"].log()[-3000:]
     assert probe.wait_for(lambda: probe.diag("learner", "real_transitions") == expected, 60, graph)
-    time.sleep(1.5)
-    assert probe.diag("learner", "td3_updates") == 0      # old data refills the buffer only
+    resumed_updates = probe.diag("learner", "td3_updates")  # restored from the checkpoint
     resumed_version = probe.diag("learner", "version")
+    time.sleep(1.5)
+    assert probe.diag("learner", "td3_updates") == resumed_updates   # old data refills the
+    assert probe.diag("learner", "version") == resumed_version       # buffer only
     assert resumed_version >= planner_version            # the newest checkpoint written
     more = write_bag(bags / "run_c", range(3, 4), 1_700_000_200 * 10**9, seed=3)
     assert probe.wait_for(lambda: probe.diag("learner", "real_transitions") == expected + more
                           and probe.diag("learner", "td3_updates", 0) > 0, 60, graph)
     summary = graph.stop("learner2")
     assert summary["version"] > resumed_version and summary["splits_skipped"] == 1, summary
+    assert summary["splits_recovered"] == 1 and summary["messages_recovered"] == len(kept)
     planner = graph.stop("planner")
     assert planner["swaps"] >= 1 and planner["swap_failures"] == 0, planner
     rows = (ckpts / "episodes.csv").read_text().splitlines()
-    assert rows[0].startswith("episode,evaluation") and len(rows) == 1 + 4 + 1   # replayed episodes not again
+    # the episode cut short has no return: learned from, not listed; replayed ones not again
+    assert rows[0].startswith("episode,evaluation") and len(rows) == 1 + 4 + 1, rows
