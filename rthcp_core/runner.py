@@ -12,7 +12,7 @@ what the ROS executor does with the same ActionBuffer.
 from __future__ import annotations
 
 import math
-from dataclasses import dataclass, field
+from dataclasses import dataclass
 from typing import Callable, Protocol
 
 import numpy as np
@@ -45,7 +45,6 @@ class EpisodeResult:
     states: np.ndarray            # (steps + 1, 4) measured states
     actions: np.ndarray           # (steps,) executed normalised actions
     rewards: np.ndarray           # (steps,)
-    inference_s: list = field(default_factory=list)
 
 
 class DelayMDPRunner:

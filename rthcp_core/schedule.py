@@ -13,7 +13,7 @@ from __future__ import annotations
 
 import logging
 import time
-from dataclasses import dataclass, field
+from dataclasses import dataclass
 
 import numpy as np
 import torch
@@ -43,7 +43,6 @@ class LearnerStats:
     last_model_loss: float = float("nan")   # last fit's final multi-step loss (normalised)
     update_seconds: float = 0.0
     version: int = 0                      # bumps whenever the planning networks change
-    history: list = field(default_factory=list)
 
 
 #: LearnerStats fields a checkpoint carries; the data sizes are re-read from the buffers

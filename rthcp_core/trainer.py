@@ -128,6 +128,7 @@ def train(config: RunConfig, output_dir: str | Path, progress: bool = True,
     (out / "checkpoints").mkdir(parents=True, exist_ok=True)
     learner = Learner(config)
     step = episode = 0
+    elapsed_wall_s = elapsed_cpu_s = 0.0
     rows: list[dict] = []
     ckpt = latest_checkpoint(out / "checkpoints") if resume else None
     if not resume:
@@ -142,6 +143,8 @@ def train(config: RunConfig, output_dir: str | Path, progress: bool = True,
     if ckpt is not None:
         meta = learner.load_payload(load_checkpoint(ckpt))
         step, episode = meta["step"], meta["episode"]
+        # the clocks go on from the checkpoint's: wall_s and cpu_s cover the whole run
+        elapsed_wall_s, elapsed_cpu_s = meta.get("wall_s", 0.0), meta.get("cpu_s", 0.0)
         # rows after the checkpoint evaluated a trajectory the resumed run does not repeat
         rows = [row for row in _read_rows(out / "eval.csv") if row["step"] <= step]
         log.info("resumed from %s at step %d", ckpt, step)
@@ -154,7 +157,8 @@ def train(config: RunConfig, output_dir: str | Path, progress: bool = True,
     runner = make_runner(config, agent, env, config.seed + 10)
     next_eval = (rows[-1]["step"] + sched.eval_every) if rows else 0
     next_ckpt = (step // sched.checkpoint_every + 1) * sched.checkpoint_every
-    t0, cpu0 = time.perf_counter(), time.process_time()
+    t0 = time.perf_counter() - elapsed_wall_s
+    cpu0 = time.process_time() - elapsed_cpu_s
     train_return = math.nan
     bar = _progress(progress, sched.total_steps, step)
     counter = {"step": step}
@@ -184,8 +188,10 @@ def train(config: RunConfig, output_dir: str | Path, progress: bool = True,
         done = step >= sched.total_steps or (
             bool(rows) and 0 < sched.stop_return <= rows[-1]["eval_return_mean"])
         if step >= next_ckpt or done:
-            save_checkpoint(out / "checkpoints" / f"checkpoint_{step:08d}.pt",
-                            learner.checkpoint_payload(step, episode, agent.delay_steps))
+            payload = learner.checkpoint_payload(step, episode, agent.delay_steps)
+            payload["meta"].update(wall_s=time.perf_counter() - t0,
+                                   cpu_s=time.process_time() - cpu0)
+            save_checkpoint(out / "checkpoints" / f"checkpoint_{step:08d}.pt", payload)
             next_ckpt = step + sched.checkpoint_every
         if done:
             break
@@ -212,7 +218,7 @@ def train(config: RunConfig, output_dir: str | Path, progress: bool = True,
                "steps_to_threshold": steps_to_threshold(rows, config.task.success_return),
                "final_eval_return": rows[-1]["eval_return_mean"],
                "best_eval_return": max(r["eval_return_mean"] for r in rows),
-               "learner": {k: v for k, v in vars(learner.stats).items() if k != "history"}}
+               "learner": dict(vars(learner.stats))}
     (out / "summary.json").write_text(json.dumps(summary, indent=2))
     return summary
 

@@ -185,3 +185,18 @@ def test_the_planner_is_warmed_up_for_the_calibrated_d(monkeypatch):
                                              torch_compile=False))
     agent = trainer.build_agent(config)
     assert agent.delay_steps == 2 and warmed == [1, 2]
+
+
+def test_a_resumed_run_reports_the_wall_and_cpu_time_of_the_whole_run(tmp_path):
+    """summary.json's wall_s is how the 20-minute target is judged: after a resume it
+    counted only the resumed part."""
+    from rthcp_core.checkpoint import latest_checkpoint, load_checkpoint
+    first = train(TINY, tmp_path, progress=False)
+    saved = load_checkpoint(latest_checkpoint(tmp_path / "checkpoints"))["meta"]
+    assert 0 < saved["wall_s"] <= first["wall_s"] + 0.1 and saved["cpu_s"] > 0
+    longer = dataclasses.replace(TINY, schedule=dataclasses.replace(TINY.schedule,
+                                                                    total_steps=400))
+    resumed = train(longer, tmp_path, progress=False)
+    assert resumed["wall_s"] >= saved["wall_s"] and resumed["cpu_s"] >= saved["cpu_s"]
+    rows = list(csv.DictReader((tmp_path / "eval.csv").open()))
+    assert [float(r["wall_s"]) for r in rows] == sorted(float(r["wall_s"]) for r in rows)
