@@ -34,9 +34,11 @@ class RTHCPController:
     def reset(self) -> None:
         self.planner.reset()
 
-    def decide(self, state, pending, explore: bool) -> np.ndarray:
+    def decide(self, state, pending, explore: bool,
+               start_tick: int | None = None) -> np.ndarray:
         self.last_result = self.planner.plan(np.asarray(state, dtype=float),
-                                             np.asarray(pending, dtype=float))
+                                             np.asarray(pending, dtype=float),
+                                             start_tick=start_tick)
         actions = np.asarray(self.last_result.actions, dtype=float)
         return _explore(actions, self.noise_std(), self.rng) if explore else actions
 
@@ -53,7 +55,8 @@ class TD3Controller:
     def reset(self) -> None:
         pass                          # pi(s) has no per-episode state
 
-    def decide(self, state, pending, explore: bool) -> np.ndarray:
+    def decide(self, state, pending, explore: bool,
+               start_tick: int | None = None) -> np.ndarray:
         state = np.asarray(state, dtype=float)
         require_finite("state", state)
         action = self.agent.act(state, self.noise_std() if explore else 0.0, self.rng)

@@ -308,6 +308,7 @@ class HybridPlanner:
         self.model = model
         self.agent = agent
         self._previous_mean: np.ndarray | None = None
+        self._previous_start_tick: int | None = None
         # compiled lazily: the first plan for each number of pending actions d compiles
         self._kernel = compiled_kernel() if cfg.torch_compile else _cem
 
@@ -318,7 +319,7 @@ class HybridPlanner:
         generator_state = self.generator.get_state()
         self.plan(np.zeros(4), np.zeros(pending_steps))
         self.generator.set_state(generator_state)
-        self._previous_mean = None
+        self.reset()
 
     def set_networks(self, model: DynamicsModel, agent: Any) -> None:
         """Plan with new model / agent weights from the next decision on."""
@@ -328,32 +329,42 @@ class HybridPlanner:
     def reset(self) -> None:
         """Forget the warm start (a new episode: the previous plan says nothing about it)."""
         self._previous_mean = None
+        self._previous_start_tick = None
 
-    def plan(self, state: Any, pending_actions: Any) -> PlanResult:
-        """Plan from s_k with the d actions pending; NaN/inf is refused before any work."""
+    def plan(self, state: Any, pending_actions: Any,
+             start_tick: int | None = None) -> PlanResult:
+        """Plan from s_k with the d actions pending; NaN/inf is refused before any work.
+
+        ``start_tick`` (k + d) aligns the warm start with the previous plan's: after a late
+        plan consecutive plans start more than d ticks apart. Without it the shift is d.
+        """
+        shift = None
+        if start_tick is not None and self._previous_start_tick is not None:
+            shift = max(int(start_tick) - self._previous_start_tick, 1)
         threads = torch.get_num_threads()
         if threads != self.cfg.threads:
             torch.set_num_threads(self.cfg.threads)
         try:
-            result = self._plan(state, pending_actions)
+            result = self._plan(state, pending_actions, shift)
         finally:
             if threads != self.cfg.threads:
                 torch.set_num_threads(threads)
         self._previous_mean = result.mean
+        self._previous_start_tick = None if start_tick is None else int(start_tick)
         return result
 
     @property
     def compiled(self) -> bool:
         return self._kernel is not _cem
 
-    def _plan(self, state: Any, pending_actions: Any) -> PlanResult:
+    def _plan(self, state: Any, pending_actions: Any, shift: int | None) -> PlanResult:
         generator_state = self.generator.get_state()
         try:
             with torch.inference_mode():
                 return plan(state, pending_actions, self.model, self.agent.actor,
                             self.agent.critic1, self.agent.critic2, self.cfg, self.task,
                             self.generator, warm_start_mean=self._previous_mean,
-                            kernel=self._kernel)
+                            shift=shift, kernel=self._kernel)
         except InvalidInput:
             raise
         except Exception as err:    # noqa: BLE001 - any compiler failure: plan eagerly
@@ -365,4 +376,4 @@ class HybridPlanner:
                         "attempt): %s", self.compile_error)
             self._kernel = _cem
             self.generator.set_state(generator_state)
-            return self._plan(state, pending_actions)
+            return self._plan(state, pending_actions, shift)

@@ -27,8 +27,9 @@ HOLD_PLAN_ID = -1
 class Controller(Protocol):
     """Something that turns (state, pending actions) into actions starting d ticks later."""
 
-    def decide(self, state: np.ndarray, pending: list[float], explore: bool) -> np.ndarray:
-        ...
+    def decide(self, state: np.ndarray, pending: list[float], explore: bool,
+               start_tick: int | None = None) -> np.ndarray:
+        """``start_tick``: the tick the returned actions start at (the decision's k + d)."""
 
     def reset(self) -> None:
         """A new episode: forget per-episode state (the planner's warm start)."""
@@ -92,7 +93,8 @@ class DelayMDPRunner:
             if in_flight is None and tick >= next_decision:
                 state = states[-1]
                 plan = np.asarray(self.controller.decide(state, buffer.pending(tick, d),
-                                                         explore), dtype=float)
+                                                         explore, start_tick=tick + d),
+                                  dtype=float)
                 require_finite("plan actions", plan)
                 arrival = self._arrival_tick(tick)
                 decisions += 1

@@ -273,7 +273,8 @@ class PlannerNode(Node):
         d = self.delay_steps
         pending = self.mirror.pending(job.tick, d)
         t0 = time.perf_counter()
-        actions = np.asarray(self.controller.decide(job.state, pending, self.explore),
+        actions = np.asarray(self.controller.decide(job.state, pending, self.explore,
+                                                    start_tick=job.tick + d),
                              dtype=float).reshape(-1)
         self.plan_times_ms.add((time.perf_counter() - t0) * 1e3)
         msg = JointTrajectory()

@@ -201,6 +201,26 @@ def test_hybrid_planner_carries_the_warm_start_and_generator() -> None:
     np.testing.assert_array_equal(r3.actions, q3.actions)
 
 
+def test_warm_start_follows_the_ticks_between_start_ticks_after_a_late_plan() -> None:
+    """d = 2, but the second plan starts 4 ticks after the first (the first was late): its
+    warm start is the first plan's mean advanced by 4, not by d."""
+    targets = [0.0] * 12
+    cfg = eager(population=100, policy_samples=0, iterations=1, horizon=5, elites=5,
+                init_std=1e-3, min_std=1e-3)            # the plan is the initial mean
+    planner = HybridPlanner(ClockModel(targets), ToyAgent(OracleActor(constant=0.0)), cfg,
+                            TASK, seed=0)
+    state, pending = np.array([0.0, 3.0, 0.0, 0.0]), np.array([0.0, 0.0])
+    planner._previous_mean = np.array([0.1, 0.2, 0.3, 0.4, 0.5])
+    planner._previous_start_tick = 10
+    late = planner.plan(state, pending, start_tick=14)
+    np.testing.assert_allclose(late.actions, [0.5, 0.0, 0.0, 0.0, 0.0], atol=5e-3)
+    planner._previous_mean = np.array([0.1, 0.2, 0.3, 0.4, 0.5])
+    on_time = planner.plan(state, pending, start_tick=16)    # 16 - 14 = d
+    np.testing.assert_allclose(on_time.actions, [0.3, 0.4, 0.5, 0.0, 0.0], atol=5e-3)
+    planner.reset()
+    assert planner._previous_start_tick is None
+
+
 @pytest.mark.parametrize("state, pending, name", [
     ([0.0, float("nan"), 0.0, 0.0], [0.0], "state"),
     ([0.0, 0.0, float("inf"), 0.0], [0.0], "state"),

@@ -19,8 +19,9 @@ class CodedController:
     def reset(self):
         self.resets = getattr(self, "resets", 0) + 1
 
-    def decide(self, state, pending, explore):
+    def decide(self, state, pending, explore, start_tick=None):
         n = len(self.decisions)
+        self.start_ticks = getattr(self, "start_ticks", []) + [start_tick]
         self.decisions.append((np.array(state), list(pending)))
         return np.array([self.code(n, j) for j in range(HORIZON)])
 
@@ -74,6 +75,9 @@ def test_late_plan_is_covered_by_the_previous_tail():
     # a late plan's actions for ticks already past were dropped, not shifted
     for n in range(1, result.decisions):
         assert controller.decisions[n][1]       # it always had pending actions
+    # decisions at ticks 0, 2, 6, 8, 12...: each plan's actions start at its tick + d, so
+    # the planner can align its warm start (shift 2, then 4 after each late plan)
+    assert controller.start_ticks[:6] == [2, 4, 8, 10, 14, 16]
 
 
 def test_plan_later_than_its_predecessors_tail_plays_fallback_and_counts_gaps():
