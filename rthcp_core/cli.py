@@ -113,7 +113,7 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--stop-return", type=float,
                    help="stop once an evaluation reaches this mean return (0 = never)")
     p.add_argument("--output", help="output directory (default runs/<algorithm>_seed<seed>)")
-    p.add_argument("--fresh", action="store_true", help="start over: delete the checkpoints in --output")
+    p.add_argument("--fresh", action="store_true", help="start over: the run in --output moves to --output/previous")
     p.add_argument("--quiet", action="store_true", help="no progress bar")
     p.set_defaults(func=cmd_train)
 

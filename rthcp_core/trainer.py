@@ -10,6 +10,7 @@ import csv
 import json
 import logging
 import math
+import shutil
 import time
 import dataclasses
 from dataclasses import dataclass
@@ -20,8 +21,7 @@ import torch
 import yaml
 
 from rthcp_core.calibrate import calibrated_delay
-from rthcp_core.checkpoint import (latest_checkpoint, list_checkpoints, load_checkpoint,
-                                   save_checkpoint)
+from rthcp_core.checkpoint import latest_checkpoint, load_checkpoint, save_checkpoint
 from rthcp_core.config import RunConfig, from_dict, to_dict
 from rthcp_core.controllers import RTHCPController, TD3Controller
 from rthcp_core.metrics import episode_metrics, summarise
@@ -125,21 +125,14 @@ def train(config: RunConfig, output_dir: str | Path, progress: bool = True,
           resume: bool = True) -> dict:
     """Train on the twin; writes eval.csv, learning_curve.png, checkpoints and summary.json."""
     out = Path(output_dir)
+    if not resume:
+        _set_aside_previous_run(out)
     (out / "checkpoints").mkdir(parents=True, exist_ok=True)
     learner = Learner(config)
     step = episode = 0
     elapsed_wall_s = elapsed_cpu_s = 0.0
     rows: list[dict] = []
     ckpt = latest_checkpoint(out / "checkpoints") if resume else None
-    if not resume:
-        # this run overwrites eval.csv and summary.json: the replaced run's checkpoints
-        # would otherwise be what the next resume (or the demo's evaluation) picks up
-        stale = list_checkpoints(out / "checkpoints")
-        if stale:
-            log.warning("fresh run: removing %d checkpoint(s) of the run in %s",
-                        len(stale), out)
-        for _, path in stale:
-            path.unlink()
     if ckpt is not None:
         meta = learner.load_payload(load_checkpoint(ckpt))
         step, episode = meta["step"], meta["episode"]
@@ -221,6 +214,26 @@ def train(config: RunConfig, output_dir: str | Path, progress: bool = True,
                "learner": dict(vars(learner.stats))}
     (out / "summary.json").write_text(json.dumps(summary, indent=2))
     return summary
+
+
+RUN_FILES = ("checkpoints", "eval.csv", "summary.json", "config.yaml", "learning_curve.png")
+
+
+def _set_aside_previous_run(out: Path) -> None:
+    """A fresh run moves the run it replaces to ``out/previous``, one deep (the run before
+    that one goes): left in place, its checkpoints were what the next resume or the demo's
+    evaluation picked up, and deleting them would lose a run to one mistyped flag."""
+    present = [path for path in (out / name for name in RUN_FILES)
+               if path.is_file() or (path.is_dir() and any(path.iterdir()))]
+    if not present:
+        return
+    previous = out / "previous"
+    if previous.exists():
+        shutil.rmtree(previous)
+    previous.mkdir(parents=True)
+    for path in present:
+        path.rename(previous / path.name)
+    log.warning("fresh run: the run it replaces is now in %s", previous)
 
 
 def steps_to_threshold(rows: list[dict], threshold: float) -> int | None:

@@ -135,17 +135,23 @@ def test_resumed_exploration_noise_continues_its_decay(tmp_path, monkeypatch):
     assert seen and seen[0] == first["steps"] and seen == sorted(seen)
 
 
-def test_a_fresh_run_leaves_no_checkpoint_of_the_run_it_replaces(tmp_path):
+def test_a_fresh_run_sets_the_run_it_replaces_aside(tmp_path):
     """resume=False (--fresh, the demo) overwrites eval.csv and summary.json; an older, longer
-    run's checkpoints stayed, and were what the demo evaluated and the next resume loaded."""
+    run's checkpoints stayed, and were what the demo evaluated and the next resume loaded.
+    They move to previous/, one deep, so a mistaken --fresh loses nothing."""
     from rthcp_core.checkpoint import latest_checkpoint, load_checkpoint
-    train(TINY, tmp_path, progress=False)
+    first = train(TINY, tmp_path, progress=False)
     shorter = dataclasses.replace(TINY, schedule=dataclasses.replace(TINY.schedule,
                                                                      total_steps=150))
     summary = train(shorter, tmp_path, progress=False, resume=False)
     latest = latest_checkpoint(tmp_path / "checkpoints")
     assert load_checkpoint(latest)["meta"]["step"] == summary["steps"] < 300
     assert len(list((tmp_path / "checkpoints").glob("*.pt"))) == 1
+    previous = tmp_path / "previous"
+    assert json.loads((previous / "summary.json").read_text())["steps"] == first["steps"]
+    assert len(list((previous / "checkpoints").glob("*.pt"))) == 2
+    train(shorter, tmp_path, progress=False, resume=False)      # one deep: the first run goes
+    assert json.loads((previous / "summary.json").read_text())["steps"] == summary["steps"]
 
 
 def test_a_calibrated_run_resumes_and_is_evaluated_with_the_d_it_trained_with(tmp_path,
