@@ -138,7 +138,10 @@ def build_parser() -> argparse.ArgumentParser:
     b.set_defaults(func=cmd_bench_plan)
 
     p = sub.add_parser("demo", help="train, evaluate and plot on the twin (make demo-headless)")
-    p.add_argument("--output", default="runs/demo")
+    # not runs/demo: that is the live demo's (make demo) bags and checkpoints, which a fresh
+    # headless run would move to previous/ and so end the live demo's resume
+    p.add_argument("--output", default="runs/demo_headless",
+                   help="output directory (default runs/demo_headless)")
     p.add_argument("--quick", action="store_true", help="a short smoke run")
     p.set_defaults(func=cmd_demo)
 
