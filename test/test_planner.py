@@ -399,3 +399,58 @@ def test_a_candidate_whose_rollout_diverges_never_wins() -> None:
     assert (result.actions <= 0.5).all()
     assert math.isfinite(result.predicted_return) and math.isfinite(result.elite_return)
     assert np.isfinite(result.mean).all()
+
+
+def test_one_cem_decision_matches_the_update_rule_worked_by_hand() -> None:
+    """Two CEM iterations on chosen noise, against the rule computed here in float64:
+    G = sum_t gamma^t r_t + gamma^H min(Q1, Q2); elites = top K by G; mean and std refit
+    with softmax(temperature G) weights, std floored at min_std; the plan is the best
+    sequence scored, elite_return the mean G of the last elites."""
+    from rthcp_core.planner import _cem
+    gamma, temperature, min_std, q1, q2 = 0.9, 10.0, 0.05, 3.0, 5.0
+    cfg = eager(population=6, policy_samples=0, iterations=2, horizon=3, elites=3,
+                temperature=temperature, init_std=1.0, min_std=min_std, gamma=gamma)
+    first = np.array([[0.0, 0.0, 0.30], [0.2, 0.0, 0.31], [-0.3, 0.1, 0.29],
+                      [0.5, 0.5, 0.5], [-0.6, 0.4, -0.7], [0.9, -0.8, 0.6]]).T   # [H, P]
+    second = torch.randn(3, 6, generator=torch.Generator().manual_seed(3)).double().numpy()
+    noise = torch.tensor(np.stack([first, second]), dtype=torch.float32)
+    model = ClockModel([0.0] * 10)
+    nets = _Nets(OracleActor(constant=0.0), ConstantCritic(q1), ConstantCritic(q2), False)
+    with torch.inference_mode():
+        best, start, mean, best_return, elite_return = _cem(
+            torch.tensor([0.0, math.pi, 0.0, 0.0]), torch.zeros(1), torch.zeros(3), noise,
+            torch.zeros(3, 0), model, nets, cfg, TASK)
+
+    def returns(actions: np.ndarray) -> np.ndarray:        # [H, P] from the start state
+        g = np.full(actions.shape[1], gamma ** 3 * min(q1, q2))
+        for t in range(3):
+            s = np.zeros((actions.shape[1], 4))
+            s[:, 1], s[:, 2] = math.pi + GAIN * actions[t], 2.0 + t   # clock: d + t + 1
+            g += gamma ** t * task_fn.reward(s, actions[t])
+        return g
+
+    def refit(actions: np.ndarray, g: np.ndarray):
+        top = np.argsort(-g)[:3]
+        w = np.exp(temperature * (g[top] - g[top].max()))
+        w /= w.sum()
+        m = actions[:, top] @ w
+        sd = np.maximum(np.sqrt(((actions[:, top] - m[:, None]) ** 2) @ w), min_std)
+        return top, m, sd
+
+    g1 = returns(first)
+    top1, mean1, std1 = refit(first, g1)
+    assert (std1 == min_std).any() and (std1 > min_std).any()     # the floor matters here
+    actions2 = np.clip(mean1[:, None] + std1[:, None] * second, -1.0, 1.0)
+    # the second iteration re-draws around the refitted distribution (calls 1..3: iter 1)
+    np.testing.assert_allclose(np.stack([c[1].numpy() for c in model.calls[4:7]]),
+                               actions2, atol=1e-5)
+    g2 = returns(actions2)
+    top2, mean2, _ = refit(actions2, g2)
+    np.testing.assert_allclose(start.numpy(), [0.0, math.pi, 1.0, 0.0], atol=1e-6)
+    np.testing.assert_allclose(mean.numpy(), mean2, atol=1e-5)
+    winner = (first[:, top1[0]], g1[top1[0]]) if g1.max() >= g2.max() \
+        else (actions2[:, top2[0]], g2[top2[0]])
+    np.testing.assert_allclose(best.numpy(), winner[0], atol=1e-5)
+    assert float(best_return) == pytest.approx(winner[1], abs=1e-5)
+    assert float(elite_return) == pytest.approx(g2[top2].mean(), abs=1e-5)
+    assert float(elite_return) < float(best_return) - 1e-3       # a mean, not the best
