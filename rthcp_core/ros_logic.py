@@ -532,7 +532,7 @@ class BridgeParams:
     auto_reset: bool = True              # start the next episode by itself when one ends
     max_episodes: int = 0                # stop publishing after this many episodes (0 = never)
     eval_every: int = 5                  # every N-th episode is a noise-free evaluation (0 never)
-    realtime_priority: int = 0           # SCHED_FIFO priority of the tick thread (0 = normal)
+    realtime_priority: int = 0           # SCHED_FIFO priority of the node's threads (0 = normal)
     wait_for_subscribers: int = 0        # hold the first tick until joint states have this many
     diagnostics_period_s: float = 1.0    # /diagnostics publication period
 
@@ -573,7 +573,7 @@ class PlannerParams:
     """The planner node: d-step MPC on every d-th joint state, one inference at a time."""
 
     run_config: str = ""                 # RunConfig YAML (algorithm, d, planner, model, td3)
-    checkpoint: str = ""                 # start from these weights ("" = wait for /rthcp/checkpoint)
+    checkpoint: str = ""                 # start weights ("" = untrained until /rthcp/checkpoint)
     calibration_plans: int = 50          # plans timed at start-up when delay_steps is 0
     calibration_margin: float = 1.5      # d = H_e,min(margin * T_i p99): the live graph is busier
     explore_without_episode: bool = True  # before any episode record: training (noise on)

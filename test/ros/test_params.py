@@ -19,3 +19,15 @@ def test_invalid_parameter_exits_naming_it(graph, node, param, message):
     proc.popen.wait(timeout=120)
     assert proc.popen.returncode == 2, proc.log()[-2000:]
     assert f"{node}: invalid parameter:" in proc.log() and message in proc.log(), proc.log()
+
+
+def test_descriptions_say_what_the_nodes_do():
+    """--help shows these: the bridge raises every thread (common.set_realtime, as README's
+    Priorities says), and a planner without a checkpoint plans with untrained networks
+    at once rather than waiting for one."""
+    from rthcp_core.ros_logic import BridgeParams, PlannerParams, describe_fields
+
+    assert "tick thread" not in describe_fields(BridgeParams)["realtime_priority"]
+    assert "threads" in describe_fields(BridgeParams)["realtime_priority"]
+    checkpoint = describe_fields(PlannerParams)["checkpoint"]
+    assert "wait" not in checkpoint and "untrained" in checkpoint
