@@ -6,7 +6,7 @@ bridge:
     auto_reset: true          # start the next episode by itself when one ends
     max_episodes: 0           # 0 = run until stopped
     eval_every: 5             # every 5th episode is a noise-free evaluation episode
-    realtime_priority: 50     # SCHED_FIFO priority of the tick thread (0 = normal; falls back with a warning)
+    realtime_priority: 50     # SCHED_FIFO priority of every thread of the node (0 = normal; falls back with a warning)
     wait_for_subscribers: 0   # hold the first tick until /furuta/joint_states has this many subscribers
     diagnostics_period_s: 1.0
     seed: 0

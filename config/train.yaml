@@ -1,6 +1,8 @@
 # RT-HCP training on the simulated twin: every hyper-parameter, with its default.
-# Loaded by `rthcp train --config config/train.yaml` and by `make demo`; each field is
-# documented (with units) in rthcp_core/config.py, where it is also validated.
+# Loaded by `rthcp train --config config/train.yaml` and by `make demo-headless` (`rthcp
+# demo`); the live `make demo` leaves the nodes' run_config empty and so runs on the same
+# defaults. Each field is documented (with units) in rthcp_core/config.py, where it is
+# also validated.
 
 algorithm: rthcp
 seed: 0
