@@ -252,13 +252,13 @@ class SafetyConfig:
     over_voltage: str = "zero"               # "zero": refuse (0 V); "clamp": saturate at max
     rotor_limit_rad: float = 1.9             # |theta| beyond this trips: 0 V, episode ends
     rotor_rearm_rad: float = 1.5             # the trip clears once |theta| is back below this
-    rotor_velocity_limit_rad_s: float = 30.0     # |theta_dot| beyond this trips (swing-ups
-    pendulum_velocity_limit_rad_s: float = 50.0  # on the twin peak near 13 and 17 rad/s)
+    rotor_velocity_limit_rad_s: float = 30.0     # |theta_dot| beyond this trips (swing-ups: ~13)
+    pendulum_velocity_limit_rad_s: float = 50.0  # |alpha_dot| beyond this trips (swing-ups: ~17)
     velocity_rearm_fraction: float = 0.5     # a velocity trip clears below this share of it
     command_timeout_ticks: int = 2           # no command for more than this many ticks: 0 V
     homing_max_voltage_v: float = 1.5        # the homing PD never asks for more than this
     homing_kp_v_per_rad: float = 3.0         # homing PD gains (V = kp theta + kd theta_dot)
-    homing_kd_v_s_per_rad: float = 0.3
+    homing_kd_v_s_per_rad: float = 0.3       # ... kd of those homing PD gains
     homing_tolerance_rad: float = 0.05       # rotor centred: |theta| below this ...
     homing_rate_tolerance_rad_s: float = 0.2  # ... and |theta_dot| below this
     settle_angle_rad: float = 0.05           # pendulum settled: |alpha mod 2 pi| below this

@@ -31,3 +31,15 @@ def test_descriptions_say_what_the_nodes_do():
     assert "threads" in describe_fields(BridgeParams)["realtime_priority"]
     checkpoint = describe_fields(PlannerParams)["checkpoint"]
     assert "wait" not in checkpoint and "untrained" in checkpoint
+
+
+def test_every_safety_parameter_has_its_own_description():
+    # a comment continued over two fields' lines showed as two half-sentences in --help
+    from rthcp_core.config import SafetyConfig
+    from rthcp_core.ros_logic import describe_fields
+
+    described = describe_fields(SafetyConfig)
+    assert described["rotor_velocity_limit_rad_s"].startswith("|theta_dot| beyond this trips")
+    assert described["pendulum_velocity_limit_rad_s"].startswith("|alpha_dot| beyond this trips")
+    assert all(text.count("(") == text.count(")") for text in described.values())
+    assert not described["homing_kd_v_s_per_rad"].startswith("homing_kd_v_s_per_rad (")
