@@ -95,7 +95,7 @@ def cmd_emulator(args) -> int:
 
 def _common(p: argparse.ArgumentParser) -> None:
     p.add_argument("--config", help="YAML RunConfig (config/train.yaml); flags override it")
-    p.add_argument("--seed", type=int)
+    p.add_argument("--seed", type=int, help="RunConfig.seed (default: the config's, 0)")
 
 
 def build_parser() -> argparse.ArgumentParser:
@@ -113,19 +113,23 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--stop-return", type=float,
                    help="stop once an evaluation reaches this mean return (0 = never)")
     p.add_argument("--output", help="output directory (default runs/<algorithm>_seed<seed>)")
-    p.add_argument("--fresh", action="store_true", help="start over: the run in --output moves to --output/previous")
+    p.add_argument("--fresh", action="store_true",
+                   help="start over: the run in --output moves to --output/previous")
     p.add_argument("--quiet", action="store_true", help="no progress bar")
     p.set_defaults(func=cmd_train)
 
     p = sub.add_parser("evaluate", help="evaluate a checkpoint (Table II, Fig. 5)")
-    p.add_argument("checkpoint")
-    p.add_argument("--episodes", type=int, default=10)
-    p.add_argument("--output")
+    p.add_argument("checkpoint",
+                   help="a checkpoint file, e.g. <run>/checkpoints/checkpoint_<step>.pt")
+    p.add_argument("--episodes", type=int, default=10,
+                   help="evaluation episodes, without exploration noise (default 10)")
+    p.add_argument("--output", help="output directory (default <run>/evaluation)")
     p.set_defaults(func=cmd_evaluate)
 
     p = sub.add_parser("calibrate", help="measure T_i per planning horizon (Table I)")
     _common(p)
-    p.add_argument("--horizons", type=int, nargs="+", default=[1, 3, 5, 10, 15])
+    p.add_argument("--horizons", type=int, nargs="+", default=[1, 3, 5, 10, 15],
+                   help="planning horizons H^p to time (default 1 3 5 10 15)")
     p.add_argument("--n", type=int, default=200, help="plans timed per horizon")
     p.set_defaults(func=cmd_calibrate)
 
@@ -133,8 +137,9 @@ def build_parser() -> argparse.ArgumentParser:
     bench = p.add_subparsers(dest="bench", required=True)
     b = bench.add_parser("plan", help="planner latency vs the bare network floor (JSON)")
     _common(b)
-    b.add_argument("--n", type=int, default=300)
-    b.add_argument("--dtype", choices=["float32", "bfloat16"])
+    b.add_argument("--n", type=int, default=300, help="plans timed (default 300)")
+    b.add_argument("--dtype", choices=["float32", "bfloat16"],
+                   help="planner.dtype (default: the config's, float32)")
     b.set_defaults(func=cmd_bench_plan)
 
     p = sub.add_parser("demo", help="train, evaluate and plot on the twin (make demo-headless)")
