@@ -290,13 +290,45 @@ def test_skipped_ticks_expire_their_actions():
 
 def test_reset_starts_a_new_episode():
     buffer = ActionBuffer()
-    buffer.submit(7, 0, [0.5], current_tick=0)
+    buffer.submit(7, 0, [0.5, 0.6, 0.7], current_tick=0)
     buffer.pop(0)
     buffer.reset()
     assert buffer.newest_plan_id is None and buffer.next_tick is None
     assert buffer.stats.accepted_plans == 0
+    assert buffer.depth(0) == 0  # the old episode's queued actions are gone
+    assert buffer.pending(0, 3) == [0.0, 0.0, 0.0]
     assert buffer.submit(0, 0, [0.4], current_tick=0).accepted  # old ids forgotten
     assert buffer.pop(0) == (0.4, True)  # ticks restart
+    assert buffer.pop(1) == (0.0, False)  # not the old plan's 0.6
+
+
+def test_reset_can_keep_the_stats():
+    buffer = ActionBuffer()
+    buffer.submit(1, 0, [0.5], current_tick=0)
+    buffer.pop(0)
+    buffer.pop(1)
+    buffer.reset(clear_stats=False)
+    stats = buffer.stats
+    assert (stats.accepted_plans, stats.played_actions, stats.gaps) == (1, 1, 1)
+    assert buffer.newest_plan_id is None and buffer.depth(0) == 0
+
+
+def test_stats_is_a_copy():
+    buffer = ActionBuffer()
+    buffer.stats.gaps += 5
+    assert buffer.stats.gaps == 0
+
+
+def test_played_history_is_bounded_by_history_len():
+    """An executor pops for hours: what it remembers of played ticks must not grow."""
+    buffer = ActionBuffer(history_len=4)
+    for tick in range(50):
+        buffer.submit(tick, tick, [0.01 * tick], current_tick=tick)
+        buffer.pop(tick)
+    assert len(buffer._played) == 4 and list(buffer._played_ticks) == [46, 47, 48, 49]
+    assert buffer.pending(46, 4) == pytest.approx([0.46, 0.47, 0.48, 0.49])
+    with pytest.raises(InvalidInput, match="from_tick 45"):
+        buffer.pending(45, 1)
 
 
 @pytest.mark.parametrize("kwargs, match", [
