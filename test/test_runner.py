@@ -2,9 +2,11 @@
 import numpy as np
 import pytest
 
+from rthcp_core import task as task_fn
 from rthcp_core.config import TaskConfig, TwinConfig
 from rthcp_core.runner import DelayMDPRunner, empirical_inference_time
 from rthcp_core.twin import FurutaTwinEnv
+from rthcp_core.validation import InvalidInput
 
 HORIZON = 5
 TASK = TaskConfig(episode_steps=60)
@@ -21,6 +23,7 @@ class CodedController:
 
     def decide(self, state, pending, explore, start_tick=None):
         n = len(self.decisions)
+        self.explore = getattr(self, "explore", []) + [explore]
         self.start_ticks = getattr(self, "start_ticks", []) + [start_tick]
         self.decisions.append((np.array(state), list(pending)))
         return np.array([self.code(n, j) for j in range(HORIZON)])
@@ -72,9 +75,14 @@ def test_late_plan_is_covered_by_the_previous_tail():
     controller, result = _run(2, inference_time=lambda: next(times))
     assert result.late_plans > 0
     assert result.gaps == 0           # H^p = 5 > the 4 ticks a late plan can leave uncovered
-    # a late plan's actions for ticks already past were dropped, not shifted
-    for n in range(1, result.decisions):
-        assert controller.decisions[n][1]       # it always had pending actions
+    # decision 1 (tick 2, plans ticks 4..8) arrives at tick 6: ticks 4, 5 play decision 0's
+    # tail, and decision 1's actions for them are dropped, not shifted onto ticks 6, 7
+    code = CodedController.code
+    np.testing.assert_allclose(result.actions[:10], [
+        0.0, 0.0, code(0, 0), code(0, 1), code(0, 2), code(0, 3), code(1, 2), code(1, 3),
+        code(2, 0), code(2, 1)])
+    # and decision 2 (tick 6) predicted from what ticks 6, 7 will really play
+    assert controller.decisions[2][1] == pytest.approx([code(1, 2), code(1, 3)])
     # decisions at ticks 0, 2, 6, 8, 12...: each plan's actions start at its tick + d, so
     # the planner can align its warm start (shift 2, then 4 after each late plan)
     assert controller.start_ticks[:6] == [2, 4, 8, 10, 14, 16]
@@ -102,3 +110,46 @@ def test_each_episode_resets_the_controller():
 def test_delay_below_one_refused():
     with pytest.raises(ValueError, match="delay_steps = 0"):
         DelayMDPRunner(None, CodedController(), 0, 0.02)
+
+
+def test_transitions_rewards_and_return_are_the_ticks_played():
+    env = FurutaTwinEnv(TASK, twin=TwinConfig.ideal())
+    controller, seen, steps = CodedController(), [], []
+    runner = DelayMDPRunner(env, controller, 2, TASK.period_s)
+    result = runner.run_episode(explore=True, seed=0,
+                                on_transition=lambda *t: seen.append(t),
+                                on_step=lambda: steps.append(1))
+    assert set(controller.explore) == {True}
+    # the coded actions are all positive: the rotor crosses its limit before the horizon
+    assert result.terminated and 0 < result.steps < TASK.episode_steps
+    assert len(seen) == len(steps) == result.steps
+    for t, (s, a, r, s_next, term) in enumerate(seen):
+        np.testing.assert_array_equal(s, result.states[t])
+        np.testing.assert_array_equal(s_next, result.states[t + 1])
+        assert (a, r, term) == (result.actions[t], result.rewards[t], t == result.steps - 1)
+    assert task_fn.terminated(result.states[-1], TASK)
+    expected = task_fn.reward(result.states[1:], result.actions)   # r(s_{t+1}, a_t)
+    np.testing.assert_allclose(result.rewards, expected, rtol=1e-6)
+    assert result.episode_return == pytest.approx(float(np.sum(expected)), rel=1e-6)
+
+
+def test_the_fallback_action_covers_the_hold_plan_and_gaps():
+    env = FurutaTwinEnv(TASK, twin=TwinConfig.ideal())
+    runner = DelayMDPRunner(env, CodedController(), 1, TASK.period_s,
+                            inference_time=lambda: 0.15, fallback_action=0.3)
+    result = runner.run_episode(explore=False, seed=0)
+    assert result.actions[0] == 0.3 and result.gaps > 0
+    assert np.count_nonzero(result.actions == 0.3) == result.gaps + 1   # + the hold tick
+
+
+class NaNController(CodedController):
+    def decide(self, state, pending, explore, start_tick=None):
+        return np.array([0.1, float("nan")])
+
+
+def test_a_non_finite_plan_is_refused_naming_it():
+    env = FurutaTwinEnv(TASK, twin=TwinConfig.ideal())
+    with pytest.raises(InvalidInput, match="plan actions"):
+        DelayMDPRunner(env, NaNController(), 1, TASK.period_s).run_episode(False, seed=0)
+    with pytest.raises(InvalidInput, match="inference-time samples"):
+        empirical_inference_time([0.01, float("nan")], np.random.default_rng(0))
