@@ -127,9 +127,9 @@ def build_parser() -> argparse.ArgumentParser:
     p.set_defaults(func=cmd_evaluate)
 
     p = sub.add_parser("calibrate", help="measure T_i per planning horizon (Table I)",
-                       description="Times the planner at each horizon; with planner.torch_compile (the "
-                       "default) it compiles one planner per horizon first (minutes the "
-                       "first time, cached after); "
+                       description="Times the planner at each horizon; with "
+                       "planner.torch_compile (the default) it compiles one planner per "
+                       "horizon first (minutes the first time, cached after); "
                        "the table is printed at the end.")
     _common(p)
     p.add_argument("--horizons", type=int, nargs="+", default=[1, 3, 5, 10, 15],
