@@ -63,8 +63,14 @@ def cmd_calibrate(args) -> int:
     from rthcp_core.trainer import build_agent
     config = dataclasses.replace(_run_config(args), delay_steps=1)
     planner = build_agent(config).planner
-    rows = measure_inference_time(planner, horizons=args.horizons, n=args.n,
-                                  period_s=config.task.period_s)
+    rows = []
+    for horizon in args.horizons:   # one at a time: a first compile takes minutes, say so
+        print(f"H^p = {horizon}: compiling the planner (cached after the first time), then "
+              f"timing {args.n} plans", file=sys.stderr, flush=True)
+        rows += measure_inference_time(planner, horizons=(horizon,), n=args.n,
+                                       period_s=config.task.period_s)
+        print(f"H^p = {horizon}: T_i p99 {rows[-1]['p99_ms']:.1f} ms", file=sys.stderr,
+              flush=True)
     print(format_table(rows))
     print(f"(dt = {config.task.period_s * 1e3:.0f} ms; H_e,min = int(T_i / dt) + 1 from p99)")
     return 0

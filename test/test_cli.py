@@ -26,3 +26,24 @@ def test_demo_writes_to_demo_headless_not_the_live_demos_directory(monkeypatch):
                         lambda output, quick=False: seen.update(output=output) or 0)
     assert cli.main(["demo"]) == 0
     assert seen["output"] == Path("runs/demo_headless")
+
+
+def test_calibrate_reports_each_horizon_as_it_goes(monkeypatch, capsys):
+    """A first compile takes minutes per horizon: the command must not sit silent until the
+    whole table is done."""
+    from rthcp_core import trainer
+    timed = []
+
+    def fake_measure(planner, horizons, n, period_s):
+        timed.extend(horizons)
+        return [{"horizon": h, "mean_ms": 9.0, "std_ms": 1.0, "p50_ms": 9.0, "p99_ms": 11.0,
+                 "max_ms": 12.0, "delay": 0.45, "delay_p99": 0.55, "he_min": 1,
+                 "he_min_mean": 1, "update_included": False, "n": n} for h in horizons]
+
+    monkeypatch.setattr(calibrate, "measure_inference_time", fake_measure)
+    monkeypatch.setattr(trainer, "build_agent", lambda config: type("A", (), {"planner": None}))
+    assert cli.main(["calibrate", "--horizons", "1", "5", "--n", "4"]) == 0
+    out, err = capsys.readouterr()
+    assert timed == [1, 5]
+    assert err.count("compiling the planner") == 2 and "H^p = 5: T_i p99 11.0 ms" in err
+    assert out.count("\n") >= 3                       # the table: header and one row each
