@@ -273,3 +273,83 @@ def test_multistep_error_batched_matches_single():
                         for s in range(3)])
     np.testing.assert_allclose(batched, np.sqrt((singles ** 2).mean(0)), rtol=1e-5)
     assert batched.shape == (6,) and (batched > 0).all()
+
+
+# --------------------------------------------------------------------------- fit details
+
+def test_first_fit_loss_is_the_exact_multistep_loss_of_the_starting_model():
+    """One full-batch step: its prediction loss is the masked K-step open-loop error of the
+    model as it was (exact prior, actions saturated, errors / output_scale) over windows
+    that stay in their episode; the fit's first-order prior must agree with it."""
+    states, actions, next_states, ids = _chained_episodes([12, 3, 9], seed=4)
+    actions = actions * 1.6                      # some beyond [-1, 1]: the motor saturates
+    model = _perturbed("hybrid", seed=2)
+    reference = _perturbed("hybrid", seed=2)
+    fit_normalisers(reference, states, actions, next_states)   # fit_model does this first
+    k_steps = 3
+    cfg = ModelConfig(rollout_steps=k_steps, max_fit_steps=1, batch_size=1024,
+                      learning_rate=1e-9)
+    losses = fit_model(model, states, actions, next_states, cfg, episode_id=ids)
+    scale = reference.output_scale
+    total, count = 0.0, 0
+    with torch.inference_mode():
+        for i in range(len(states)):
+            state = states[i]
+            for k in range(k_steps):
+                if i + k >= len(states) or ids[i + k] != ids[i]:
+                    break
+                state = reference.step(state, actions[i + k])
+                total += float((((state - next_states[i + k]) / scale) ** 2).mean())
+                count += 1
+    assert losses["pred_loss_history"][0] == pytest.approx(total / count, rel=0.02)
+    assert total / count > 1.0                    # the perturbed residual is far from zero
+
+
+def test_fit_on_data_the_prior_explains_exactly_stays_finite():
+    """Exact prior data: the residual target is zero, so output_scale sits at its floor
+    instead of dividing by zero, and the fitted model is still the prior."""
+    from rthcp_core.model import MIN_OUTPUT_SCALE
+    states, actions, next_states, ids = _chained_episodes([20, 20])
+    model = make_model(ModelConfig(), PARAMS, TASK, seed=0)
+    losses = fit_model(model, states, actions, next_states,
+                       ModelConfig(max_fit_steps=5), episode_id=ids)
+    assert losses["output_scale"] == pytest.approx([MIN_OUTPUT_SCALE] * 4)
+    assert np.isfinite(losses["pred_loss_history"]).all()
+    with torch.inference_mode():
+        torch.testing.assert_close(model.step(states, actions), next_states,
+                                   atol=1e-3, rtol=0.0)
+
+
+def test_the_aphynity_penalty_shrinks_the_residual_when_the_prediction_weight_is_zero(
+        twin_train):
+    """lambda0 = tau = 0 leaves only ||F_a||^2: the fit must pull the residual to zero."""
+    states, actions, next_states, episode = (x[:1000] for x in twin_train)
+    model = _perturbed("hybrid", seed=7)
+    probe = _perturbed("hybrid", seed=7)
+    fit_normalisers(probe, *(torch.as_tensor(x, dtype=torch.float32)
+                             for x in (states, actions, next_states)))
+    with torch.no_grad():
+        start_norm = float(probe.network_output(
+            torch.as_tensor(states, dtype=torch.float32),
+            torch.as_tensor(actions, dtype=torch.float32)).square().mean())
+    cfg = ModelConfig(max_fit_steps=150, aphynity_lambda0=0.0, aphynity_tau=0.0,
+                      learning_rate=3e-3)
+    losses = fit_model(model, states, actions, next_states, cfg, episode_id=episode,
+                       generator=torch.Generator().manual_seed(0))
+    assert start_norm > 0.1
+    assert losses["residual_norm_last"] < 0.1 * start_norm
+
+
+@pytest.mark.parametrize("start, acts, name", [
+    ([0.0, float("nan"), 0.0, 0.0], [0.1, 0.2], "start_state"),
+    ([0.0, 0.0, 0.0, 0.0], [0.1, float("inf")], "actions"),
+])
+def test_predict_trajectory_refuses_non_finite_input(start, acts, name):
+    with pytest.raises(InvalidInput, match=name):
+        predict_trajectory(make_model(ModelConfig(), PARAMS, TASK, seed=0), start, acts)
+
+
+def test_make_model_seed_fixes_the_initialisation():
+    a, b, c = (make_model(ModelConfig(), PARAMS, TASK, seed=s) for s in (3, 3, 4))
+    assert torch.equal(a.net[0].weight, b.net[0].weight)
+    assert not torch.equal(a.net[0].weight, c.net[0].weight)
