@@ -337,7 +337,7 @@ def episode_windows(states, actions, next_states, episode_id, horizon: int, ever
     """
     states, actions, next_states = (np.asarray(x) for x in (states, actions, next_states))
     episode_id = np.asarray(episode_id)
-    starts = [i for i in range(0, len(states) - horizon, every)
+    starts = [i for i in range(0, len(states) - horizon + 1, every)
               if (episode_id[i:i + horizon] == episode_id[i]).all()]
     if not starts:
         raise InvalidInput(f"no {horizon}-step window inside one episode in {len(states)} rows")

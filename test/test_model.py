@@ -340,6 +340,19 @@ def test_the_aphynity_penalty_shrinks_the_residual_when_the_prediction_weight_is
     assert losses["residual_norm_last"] < 0.1 * start_norm
 
 
+def test_episode_windows_stay_inside_one_episode_and_use_every_full_window():
+    ids = np.array([0, 0, 0, 1, 1, 1, 1])
+    states = np.arange(7.0)[:, None] * np.ones(4)
+    next_states, actions = states + 0.5, np.arange(7.0) / 10
+    truth, acts = episode_windows(states, actions, next_states, ids, horizon=3, every=1)
+    # windows start at rows 0, 3 and 4; rows 1, 2 would run into episode 1
+    np.testing.assert_array_equal(truth[:, 0, 0], [0.0, 3.0, 4.0])
+    np.testing.assert_array_equal(truth[2, 1:, 0], [4.5, 5.5, 6.5])
+    np.testing.assert_array_equal(acts, [[0.0, 0.1, 0.2], [0.3, 0.4, 0.5], [0.4, 0.5, 0.6]])
+    with pytest.raises(InvalidInput, match="no 4-step window"):
+        episode_windows(states[:5], actions[:5], next_states[:5], ids[:5], horizon=4, every=1)
+
+
 @pytest.mark.parametrize("start, acts, name", [
     ([0.0, float("nan"), 0.0, 0.0], [0.1, 0.2], "start_state"),
     ([0.0, 0.0, 0.0, 0.0], [0.1, float("inf")], "actions"),
