@@ -152,6 +152,37 @@ def test_policy_delay_and_polyak_targets():
     assert agent.update(batch)["actor_loss"] == out["actor_loss"]
 
 
+def test_critic_loss_is_the_clipped_double_q_target_worked_by_hand():
+    """y = r + not_done * gamma * min(Q1', Q2')(s', clip(pi'(s') + clip(eps, +-c), +-1)),
+    eps ~ N(0, sigma^2) from the agent's generator; loss = MSE(Q1, y) + MSE(Q2, y).
+    The online actor is moved away from its target so the two cannot be confused, and
+    sigma is large and pi' near 0.6 so both clips act."""
+    cfg = dataclasses.replace(SMALL, policy_noise=3.0, noise_clip=0.6, gamma=0.9)
+    agent = TD3Agent(cfg, seed=4)
+    with torch.no_grad():
+        for p in agent.actor.parameters():
+            p.add_(0.5)
+        agent.actor_target.net[-1].bias.add_(0.7)     # pi'(s') ~ 0.6: + 0.6 crosses 1
+    batch = _random_batch(seed=2, terminal_share=0.5)
+    generator = torch.Generator()
+    generator.set_state(agent.generator.get_state())
+    with torch.no_grad():
+        feats, next_feats = task.features(batch["state"]), task.features(batch["next_state"])
+        raw = torch.randn(batch["action"].shape, generator=generator) * 3.0
+        assert (raw.abs() > 0.6).any()
+        target_action = agent.actor_target(next_feats) + raw.clamp(-0.6, 0.6)
+        assert (target_action.abs() > 1.0).any()
+        target_action = target_action.clamp(-1.0, 1.0)
+        q1t = agent.critic1_target(next_feats, target_action)
+        q2t = agent.critic2_target(next_feats, target_action)
+        assert not torch.equal(q1t <= q2t, torch.ones_like(q1t, dtype=torch.bool))
+        y = batch["reward"] + batch["not_done"] * 0.9 * torch.minimum(q1t, q2t)
+        expected = (((agent.critic1(feats, batch["action"]) - y) ** 2).mean()
+                    + ((agent.critic2(feats, batch["action"]) - y) ** 2).mean())
+    assert 0.0 < float(batch["not_done"].mean()) < 1.0
+    assert agent.update(batch)["critic_loss"] == pytest.approx(float(expected), rel=1e-5)
+
+
 def test_targets_take_no_gradient():
     agent = TD3Agent(SMALL, seed=0)
     agent.update(_random_batch())
@@ -193,6 +224,7 @@ def test_state_dict_round_trip_resumes_identically(tmp_path):
     torch.testing.assert_close(resumed.policy(states), trained.policy(states), rtol=0, atol=0)
     torch.testing.assert_close(resumed.value(states), trained.value(states), rtol=0, atol=0)
     assert resumed.updates == trained.updates
+    assert resumed.last_actor_loss == trained.last_actor_loss and trained.updates % 2 == 1
     # optimiser moments, counter and smoothing-noise stream all carried over
     for i in range(5, 9):
         assert resumed.update(_random_batch(seed=i)) == trained.update(_random_batch(seed=i))
