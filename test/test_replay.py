@@ -92,6 +92,24 @@ def test_sample_shapes_dtypes_and_not_done():
     assert 0 <= int(index.min()) and int(index.max()) < 30
 
 
+def test_sample_reaches_every_stored_row_and_only_those():
+    buffer = ReplayBuffer(10)
+    _fill(buffer, range(3))
+    index = buffer.sample(300, np.random.default_rng(1))["state"][:, 0].round().long()
+    assert set(index.tolist()) == {0, 1, 2}
+    _fill(buffer, range(3, 13))                          # wrapped: rows 3..12 stored
+    index = buffer.sample(500, np.random.default_rng(2))["state"][:, 0].round().long()
+    assert set(index.tolist()) == set(range(3, 13))
+
+
+def test_state_and_next_state_row_counts_must_match():
+    states, actions, rewards, next_states, done, ids = _batch(range(4))
+    buffer = ReplayBuffer(10)
+    with pytest.raises(InvalidInput, match="next_state has 3 rows, state has 4"):
+        buffer.add_batch(states, actions, rewards, next_states[:3], done, ids)
+    assert len(buffer) == 0
+
+
 def test_sample_is_determined_by_the_rng():
     buffer = ReplayBuffer(100)
     _fill(buffer, range(100))
@@ -185,9 +203,13 @@ def test_load_state_dict_refuses_a_mismatch_and_leaves_the_buffer_unchanged():
     _fill(target, range(2))
     with pytest.raises(InvalidInput, match="capacity 8"):
         target.load_state_dict(source.state_dict())
-    corrupt = ReplayBuffer(4).state_dict() | {"size": 1, "next": 1}
-    with pytest.raises(InvalidInput):
+    one_row = ReplayBuffer(4)
+    _fill(one_row, range(1))
+    corrupt = one_row.state_dict() | {"next": 3}        # rows fit size 1, next does not
+    with pytest.raises(InvalidInput, match="inconsistent size 1 / next 3"):
         target.load_state_dict(corrupt)
+    with pytest.raises(InvalidInput, match="holds 1 rows, size says 2"):
+        target.load_state_dict(one_row.state_dict() | {"size": 2, "next": 2})
     poisoned = ReplayBuffer(4)
     _fill(poisoned, range(2))
     poisoned_state = poisoned.state_dict()
