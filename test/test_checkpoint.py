@@ -239,11 +239,11 @@ def test_naming_and_listing(tmp_path):
     for bad in (-1, 1.0, True):
         with pytest.raises(InvalidInput, match="step"):
             checkpoint_path(tmp_path, bad)
-    for step in (5000, 200, 123_456_789):
+    for step in (5000, 200, 123_456_789, 99_999_999):   # by step, not name, past 8 digits
         save_checkpoint(checkpoint_path(tmp_path, step), {"step": step})
     (tmp_path / "checkpoint_latest.pt").write_bytes(b"x")  # not a step name: ignored
     (tmp_path / ".checkpoint_00999999.pt.abc.tmp").write_bytes(b"x")  # leftover temp: ignored
-    assert [s for s, _ in list_checkpoints(tmp_path)] == [200, 5000, 123_456_789]
+    assert [s for s, _ in list_checkpoints(tmp_path)] == [200, 5000, 99_999_999, 123_456_789]
     assert latest_checkpoint(tmp_path) == checkpoint_path(tmp_path, 123_456_789)
 
 
@@ -283,3 +283,39 @@ def test_ordered_dict_state_dict_loads_into_a_module(tmp_path):
     layer = torch.nn.Linear(3, 2)
     layer.load_state_dict(loaded["m"])
     assert torch.equal(layer.weight.detach(), torch.ones(2, 3))
+
+
+def _retampered(path, change) -> None:
+    """Rewrite the file with ``change`` applied to its stored payload, checksum kept."""
+    envelope = torch.load(path, weights_only=True)
+    change(envelope["payload"])
+    torch.save(envelope, path)
+
+
+@pytest.mark.parametrize("change", [
+    lambda p: p.__setitem__("w", p["w"].reshape(3, 2)),                  # same bytes, shape
+    lambda p: p.__setitem__("w", p["w"].view(torch.int32)),              # same bytes, dtype
+    lambda p: p.__setitem__("seq", tuple(p["seq"])),                     # list -> tuple
+    lambda p: p.__setitem__("flag", 1),                                  # True -> 1
+], ids=["shape", "dtype", "list-tuple", "bool-int"])
+def test_a_change_that_keeps_the_bytes_is_still_a_checksum_mismatch(tmp_path, change):
+    path = save_checkpoint(tmp_path / "c.pt", {"w": torch.arange(6, dtype=torch.float32),
+                                               "seq": [1, 2], "flag": True})
+    _retampered(path, change)
+    with pytest.raises(CheckpointError, match="checksum mismatch"):
+        load_checkpoint(path)
+
+
+def test_a_malformed_numpy_marker_is_refused_even_with_a_valid_checksum(tmp_path):
+    path = save_checkpoint(tmp_path / "c.pt", {"a": np.arange(3)})
+    envelope = torch.load(path, weights_only=True)
+    envelope["payload"]["a"]["data"] = "not a tensor"
+    envelope["sha256"] = ckpt._digest(envelope["payload"])
+    torch.save(envelope, path)
+    with pytest.raises(CheckpointError, match=r"malformed numpy marker at payload\['a'\]"):
+        load_checkpoint(path)
+
+
+def test_saved_files_are_world_readable(tmp_path):
+    path = save_checkpoint(tmp_path / "c.pt", {"x": 1})
+    assert path.stat().st_mode & 0o777 == 0o644       # not mkstemp's 0600
