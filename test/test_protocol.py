@@ -79,6 +79,7 @@ def test_byte_by_byte_feeding_gives_the_same_messages():
     (lambda: State(seq=-1), "State.seq"),
     (lambda: State(applied_voltage_mv=40000), "State.applied_voltage_mv"),
     (lambda: Command(voltage_mv=1.5), "Command.voltage_mv"),
+    (lambda: Command(seq=True), "Command.seq"),
     (lambda: Config(counts_per_rev=2 ** 32), "Config.counts_per_rev"),
     (lambda: Hello(firmware_name="x" * 17), "Hello.firmware_name"),
     (lambda: Hello(firmware_name="caf\u00e9"), "Hello.firmware_name"),
@@ -127,6 +128,28 @@ def test_wrong_length_for_the_type_is_refused():
     out, parser = parse(bytes(wrong) + good + bytes(MAX_FRAME))
     assert out == [Command(1, 100)]
     assert parser.stats.bad_length >= 1
+    too_long = bytearray(encode(State()))
+    too_long[2] = 25                                # refused from the header, not the CRC
+    out, parser = parse(bytes(too_long) + good)
+    assert out == [Command(1, 100)]
+    assert parser.stats.bad_length == 1 and parser.stats.crc_errors == 0
+
+
+def test_skipped_bytes_and_one_resync_per_recovery_are_counted():
+    good = encode(Command(1, 100))
+    out, parser = parse(b"\x00\x01\x02" + good + good + b"\x07" + good)
+    assert out == [Command(1, 100)] * 3
+    assert parser.stats.skipped_bytes == 4
+    assert parser.stats.resyncs == 2       # after the 3 leading bytes and after the 1 between
+
+
+def test_reset_forgets_a_partial_frame():
+    parser = StreamParser()
+    frame = encode(State(seq=5))
+    assert parser.feed(frame[:10]) == [] and parser.buffered == 10
+    parser.reset()
+    assert parser.buffered == 0
+    assert parser.feed(frame) == [State(seq=5)] and parser.stats.errors == 0
 
 
 def test_crc_good_but_invalid_payload_is_malformed():
