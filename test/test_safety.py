@@ -50,6 +50,7 @@ def test_rotor_limit_trips_to_zero_and_rearms_only_below_the_hysteresis_band():
     safety = layer(rotor_limit_rad=1.9, rotor_rearm_rad=1.5)
     safety.filter_command(-3.0, 0)
     assert safety.check_state((1.95, 0.0), STILL) == ROTOR_LIMIT
+    assert safety.check_state((2.05, 0.0), STILL) == ROTOR_LIMIT   # still beyond: same trip
     assert safety.output(1) == (0.0, ROTOR_LIMIT)           # the held command is dropped
     assert safety.filter_command(-3.0, 1) == (0.0, ROTOR_LIMIT)
     for theta in (1.8, 1.6, -1.7):                          # inside the band: still tripped
@@ -79,7 +80,10 @@ def test_non_finite_state_trips():
     safety = layer()
     safety.filter_command(1.0, 0)
     assert safety.check_state((math.nan, 0.0), STILL) == NON_FINITE
+    assert safety.check_state(STILL, (math.inf, 0.0)) == NON_FINITE
+    assert safety.trips[NON_FINITE] == 1                     # one trip, not one per tick
     assert safety.output(0) == (0.0, NON_FINITE)
+    assert safety.filter_command(1.0, 1, homing=True) == (0.0, NON_FINITE)  # homing too
     assert safety.check_state(STILL, STILL) is None
 
 
@@ -172,6 +176,25 @@ def test_homing_gives_up_with_zero_volts_after_its_timeout():
     steps = [routine.step((1.0, 0.5), (0.0, 3.0)) for _ in range(10)]
     assert steps[-1] == (0.0, True, "timeout") and not routine.succeeded
     assert sum(not s.done for s in steps) == 5
+
+
+def test_homing_settles_only_after_settle_ticks_consecutive_still_centred_ticks():
+    config = SafetyConfig(settle_ticks=3)
+    routine = HomingRoutine(config)
+    # centring needs the rotor slow as well as near 0
+    assert routine.step((0.0, 0.0), (0.5, 0.0)).phase == "centre"
+    assert routine.step((0.0, 0.0), STILL).phase == "settle"
+    hanging = (0.0, 2 * math.pi + 0.01)                     # a full turn away: hanging
+    assert not routine.step(hanging, STILL).done
+    assert not routine.step(hanging, STILL).done
+    assert not routine.step((0.0, 0.5), STILL).done         # swinging: the count restarts
+    assert not routine.step(hanging, STILL).done
+    assert not routine.step(hanging, STILL).done
+    assert not routine.step((0.1, 2 * math.pi), STILL).done  # rotor off centre: restarts
+    assert not routine.step(hanging, STILL).done
+    assert not routine.step(hanging, STILL).done
+    assert routine.step(hanging, STILL) == (0.0, True, "done")   # the 3rd in a row
+    assert routine.succeeded and routine.step(hanging, STILL) == (0.0, True, "done")
 
 
 def test_homing_refuses_a_non_finite_state():
