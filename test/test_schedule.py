@@ -141,3 +141,54 @@ def test_checkpoint_round_trip_continues_the_learner_random_streams(tmp_path):
         learner.rng.integers(0, 2**62, 4).tolist()
     assert torch.equal(torch.randn(4, generator=restored.generator),
                        torch.randn(4, generator=learner.generator))
+
+
+class _DriftModel:
+    """theta += 0.6 rad a step (the rotor limit is crossed on the 4th), except that rows at
+    alpha = 2 stand still (alive to the horizon) and rows at alpha = 1 diverge to NaN from
+    their 2nd step."""
+
+    def __init__(self):
+        self.calls = 0
+
+    def step(self, state, action):
+        self.calls += 1
+        nxt = state + torch.tensor([0.6, 0.0, 0.0, 0.0])
+        nxt[state[:, 1] == 2.0] = state[state[:, 1] == 2.0]
+        if self.calls >= 2:
+            nxt[state[:, 1] == 1.0] = float("nan")
+        return nxt
+
+
+def test_imagination_stops_rows_at_termination_and_divergence_and_pays_r_of_s_next():
+    from rthcp_core import task as task_fn
+    config = _config(imagination_rollouts=40, imagination_horizon=6)
+    config = dataclasses.replace(config, td3=dataclasses.replace(
+        config.td3, exploration_noise_end=3.0))           # large: the clamp must act
+    learner = Learner(config)
+    for alpha in (0.0, 1.0, 2.0) * 14:                   # 42 start states to draw from
+        learner.observe(np.array([0.0, alpha, 0.0, 0.0]), 0.0, 0.0,
+                        np.array([0.0, alpha, 0.0, 0.0]), False, 0)
+    learner.model = _DriftModel()
+    added = learner.imagine()
+    data = learner.imagined.arrays()
+    hanging, still = data["state"][:, 1] == 0.0, data["state"][:, 1] == 2.0
+    n_hanging, n_still = int(hanging.sum()) // 4, int(still.sum()) // 6
+    n_diverging = int((data["state"][:, 1] == 1.0).sum())
+    assert min(n_hanging, n_still, n_diverging) > 0 and added == len(data["state"])
+    # alpha = 0 rows: 4 transitions, the last terminated, none after (while alpha = 2 rows
+    # run on to the horizon); alpha = 1 rows: only the first (the next one diverged)
+    assert n_hanging + n_still + n_diverging == 40
+    assert added == 4 * n_hanging + 6 * n_still + n_diverging
+    np.testing.assert_allclose(np.sort(np.unique(data["state"][hanging, 0])),
+                               [0.0, 0.6, 1.2, 1.8], atol=1e-6)
+    assert (data["state"][~hanging, 0] == 0.0).all()
+    drift = np.where(still[:, None], 0.0, [0.6, 0.0, 0.0, 0.0])
+    np.testing.assert_allclose(data["next_state"], data["state"] + drift, atol=1e-6)
+    np.testing.assert_array_equal(data["terminated"],
+                                  np.isclose(data["next_state"][:, 0], 2.4, atol=1e-5))
+    np.testing.assert_allclose(data["reward"],
+                               task_fn.reward(data["next_state"], data["action"]), rtol=1e-5)
+    assert (np.abs(data["action"]) <= 1.0).all() and (np.abs(data["action"]) == 1.0).any()
+    policy = learner.agent.policy(torch.as_tensor(data["state"], dtype=torch.float32))
+    assert not np.allclose(data["action"], policy.numpy(), atol=1e-3)   # noise was added
