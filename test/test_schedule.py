@@ -2,6 +2,7 @@
 import dataclasses
 
 import numpy as np
+import pytest
 import torch
 
 from rthcp_core.checkpoint import load_checkpoint, save_checkpoint
@@ -192,3 +193,42 @@ def test_imagination_stops_rows_at_termination_and_divergence_and_pays_r_of_s_ne
     assert (np.abs(data["action"]) <= 1.0).all() and (np.abs(data["action"]) == 1.0).any()
     policy = learner.agent.policy(torch.as_tensor(data["state"], dtype=torch.float32))
     assert not np.allclose(data["action"], policy.numpy(), atol=1e-3)   # noise was added
+
+
+def test_fits_wait_for_model_fit_first_and_imagination_for_a_fitted_model():
+    learner = Learner(_config(learning_starts=100, model_fit_first=300))
+    _fill(learner, 200)                          # enough for TD3 and imagination, not a fit
+    assert not learner.between_episodes(200)
+    assert learner.stats.model_fits == 0 and learner.stats.imagination_rounds == 0
+    _fill(learner, 120, seed=1)
+    assert learner.between_episodes(320)
+    assert learner.stats.model_fits == 1 and learner.stats.imagination_rounds == 1
+
+
+def test_every_change_of_the_planning_networks_bumps_the_version():
+    """The planner node and the runner reload weights when the version moves."""
+    learner = Learner(_config(updates_per_step=3))
+    _fill(learner, 350)
+    version = learner.stats.version
+    assert learner.after_step(350) == 3 and learner.stats.td3_updates == 3
+    assert learner.stats.version == version + 1
+    assert learner.between_episodes(350)
+    assert learner.stats.version == version + 2
+    assert not learner.between_episodes(351)     # nothing due: the version stays
+    assert learner.stats.version == version + 2
+
+
+def test_load_payload_without_replay_leaves_the_data_alone():
+    """``rthcp evaluate`` loads networks only: D_real stays empty."""
+    trained = Learner(_config())
+    _fill(trained, 350)
+    trained.between_episodes(350)
+    payload = trained.checkpoint_payload(350, 3)
+    fresh = Learner(_config())
+    fresh.load_payload(payload, with_replay=False)
+    assert len(fresh.real) == 0
+    for a, b in zip(fresh.agent.actor.parameters(), trained.agent.actor.parameters()):
+        torch.testing.assert_close(a, b)
+    payload["format"] = "something else"
+    with pytest.raises(ValueError, match="checkpoint format 'something else'"):
+        Learner(_config()).load_payload(payload)
