@@ -14,6 +14,7 @@ import sys
 from pathlib import Path
 
 from rthcp_core.config import ConfigError, RunConfig, load_config
+from rthcp_core.metrics import report_json
 
 
 def _run_config(args) -> RunConfig:
@@ -44,7 +45,7 @@ def cmd_train(args) -> int:
     config = _run_config(args)
     out = Path(args.output or f"runs/{config.algorithm}_seed{config.seed}")
     summary = train(config, out, progress=not args.quiet, resume=not args.fresh)
-    print(json.dumps(summary, indent=2))
+    print(report_json(summary))
     print(f"results in {out}/ (eval.csv, learning_curve.png, checkpoints/, summary.json)")
     return 0
 
@@ -53,7 +54,7 @@ def cmd_evaluate(args) -> int:
     from rthcp_core.trainer import evaluate
     out = Path(args.output or Path(args.checkpoint).parent.parent / "evaluation")
     report = evaluate(args.checkpoint, args.episodes, out)
-    print(json.dumps({k: v for k, v in report.items() if k != "per_episode"}, indent=2))
+    print(report_json({k: v for k, v in report.items() if k != "per_episode"}))
     print(f"trajectory plot: {out / 'trajectory.png'}")
     return 0
 

@@ -7,10 +7,10 @@ summary, and prints where they are.
 from __future__ import annotations
 
 import dataclasses
-import json
 from pathlib import Path
 
 from rthcp_core.config import RunConfig, load_config
+from rthcp_core.metrics import report_json
 
 DEFAULT_CONFIG = Path(__file__).resolve().parent.parent / "config" / "train.yaml"
 
@@ -31,8 +31,8 @@ def run_demo(output: Path, quick: bool = False) -> int:
     report = evaluate(checkpoint, episodes, output / "evaluation")
     result = {"training": summary,
               "evaluation": {k: v for k, v in report.items() if k != "per_episode"}}
-    (output / "demo_summary.json").write_text(json.dumps(result, indent=2, default=str))
-    print(json.dumps(result, indent=2, default=str))
+    (output / "demo_summary.json").write_text(report_json(result))
+    print(report_json(result))
     print(f"\nlearning curve : {output / 'learning_curve.png'}")
     print(f"trajectory     : {output / 'evaluation' / 'trajectory.png'}")
     print(f"summary        : {output / 'demo_summary.json'}")

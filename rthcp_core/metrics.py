@@ -1,7 +1,9 @@
 """Control-quality figures of the paper's Table II, computed from one episode's states."""
 from __future__ import annotations
 
+import json
 import math
+from typing import Any
 
 import numpy as np
 
@@ -22,7 +24,8 @@ def swing_up_tick(states: np.ndarray, tolerance_rad: float = UPRIGHT_TOLERANCE_R
 def episode_metrics(states: np.ndarray, period_s: float) -> dict:
     """Swing-up time (s) and rotor deviation after swing-up (rad): max and mean |theta|.
 
-    Both are +inf when the pendulum never reaches upright (as the paper reports RT-PETS).
+    Both are +inf when the pendulum never reaches upright (as the paper reports RT-PETS);
+    the JSON reports write that as null (``report_json``).
     """
     tick = swing_up_tick(states)
     if tick is None:
@@ -45,3 +48,26 @@ def summarise(values) -> dict:
         return {"mean": math.inf, "std": math.inf,
                 "finite_fraction": float(np.isfinite(array).mean())}
     return {"mean": float(array.mean()), "std": float(array.std())}
+
+
+def _strict(value: Any) -> Any:
+    if isinstance(value, dict):
+        return {str(k): _strict(v) for k, v in value.items()}
+    if isinstance(value, (list, tuple)):
+        return [_strict(v) for v in value]
+    if isinstance(value, np.ndarray):
+        return _strict(value.tolist())
+    if isinstance(value, (bool, np.bool_)):
+        return bool(value)
+    if isinstance(value, (int, np.integer)):
+        return int(value)
+    if isinstance(value, (float, np.floating)):
+        return float(value) if math.isfinite(value) else None
+    return value
+
+
+def report_json(report: Any) -> str:
+    """A report (summary.json, evaluation.json) as strict JSON: a figure that does not exist
+    (inf for a policy that never swings up, NaN before any update) is null, so jq and
+    JavaScript read the files too; ``finite_fraction`` says how many episodes it covers."""
+    return json.dumps(_strict(report), indent=2, allow_nan=False, default=str)

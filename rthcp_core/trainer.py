@@ -7,7 +7,6 @@ their learning curves compare under identical conditions.
 from __future__ import annotations
 
 import csv
-import json
 import logging
 import math
 import shutil
@@ -24,7 +23,7 @@ from rthcp_core.calibrate import calibrated_delay
 from rthcp_core.checkpoint import latest_checkpoint, load_checkpoint, save_checkpoint
 from rthcp_core.config import RunConfig, from_dict, to_dict
 from rthcp_core.controllers import RTHCPController, TD3Controller
-from rthcp_core.metrics import episode_metrics, summarise
+from rthcp_core.metrics import episode_metrics, report_json, summarise
 from rthcp_core.planner import HybridPlanner
 from rthcp_core.plots import learning_curve, trajectory
 from rthcp_core.runner import DelayMDPRunner, empirical_inference_time
@@ -212,7 +211,7 @@ def train(config: RunConfig, output_dir: str | Path, progress: bool = True,
                "final_eval_return": rows[-1]["eval_return_mean"],
                "best_eval_return": max(r["eval_return_mean"] for r in rows),
                "learner": dict(vars(learner.stats))}
-    (out / "summary.json").write_text(json.dumps(summary, indent=2))
+    (out / "summary.json").write_text(report_json(summary))
     return summary
 
 
@@ -285,7 +284,7 @@ def evaluate(checkpoint: str | Path, episodes: int, output_dir: str | Path,
               "upright_fraction": summarise([e["upright_fraction"] for e in per_episode]),
               "gaps": int(sum(e["gaps"] for e in per_episode)),
               "per_episode": per_episode}
-    (out / "evaluation.json").write_text(json.dumps(report, indent=2, default=str))
+    (out / "evaluation.json").write_text(report_json(report))
     return report
 
 

@@ -77,6 +77,11 @@ def test_evaluate_reports_table_two_figures(smoke_run, tmp_path):
     report = evaluate(checkpoint, 2, tmp_path)
     assert set(report) >= {"return", "swing_up_time_s", "rotor_deviation_max_rad", "gaps"}
     assert (tmp_path / "trajectory.png").exists()
+    # strict JSON (no Infinity / NaN), even where the smoke policy never swings up
+    json.loads((tmp_path / "evaluation.json").read_text(),
+               parse_constant=lambda c: pytest.fail(f"non-strict JSON constant {c}"))
+    json.loads((out / "summary.json").read_text(),
+               parse_constant=lambda c: pytest.fail(f"non-strict JSON constant {c}"))
 
 
 def test_cli_refuses_an_invalid_config_naming_it(tmp_path, capsys):
