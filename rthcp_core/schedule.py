@@ -194,11 +194,7 @@ class Learner:
                  self.config.schedule.imagination_updates, time.perf_counter() - t0)
 
     # ------------------------------------------------------------------ checkpoints
-    def checkpoint_payload(self, step: int, episode: int,
-                           delay_steps: int | None = None) -> dict:
-        """``delay_steps``: the d the run planned with, where the config says 0 (calibrate),
-        so resuming and evaluating plan with the same d instead of measuring a new one."""
-        meta_delay = {} if delay_steps is None else {"delay_steps": int(delay_steps)}
+    def checkpoint_payload(self, step: int, episode: int) -> dict:
         return {
             "format": CHECKPOINT_FORMAT,
             "config": to_dict(self.config),
@@ -213,8 +209,7 @@ class Learner:
                      "algorithm": self.config.algorithm,
                      "last_fit_step": int(self._last_fit_step),
                      "last_imagination_step": int(self._last_imagination_step),
-                     "stats": {name: getattr(self.stats, name) for name in _RESUMED_STATS},
-                     **meta_delay},
+                     "stats": {name: getattr(self.stats, name) for name in _RESUMED_STATS}},
         }
 
     def _load_replay(self, state: dict) -> None:

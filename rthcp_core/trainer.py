@@ -180,8 +180,11 @@ def train(config: RunConfig, output_dir: str | Path, progress: bool = True,
         done = step >= sched.total_steps or (
             bool(rows) and 0 < sched.stop_return <= rows[-1]["eval_return_mean"])
         if step >= next_ckpt or done:
-            payload = learner.checkpoint_payload(step, episode, agent.delay_steps)
-            payload["meta"].update(wall_s=time.perf_counter() - t0,
+            payload = learner.checkpoint_payload(step, episode)
+            # what the run adds to the learner's state: the d it planned with (resuming and
+            # evaluating keep it, with_trained_delay) and the time it has taken so far
+            payload["meta"].update(delay_steps=int(agent.delay_steps),
+                                   wall_s=time.perf_counter() - t0,
                                    cpu_s=time.process_time() - cpu0)
             save_checkpoint(out / "checkpoints" / f"checkpoint_{step:08d}.pt", payload)
             next_ckpt = step + sched.checkpoint_every
