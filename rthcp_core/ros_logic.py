@@ -194,8 +194,12 @@ class StampTicks:
         self._ticks: dict[int, int] = {}
 
     def record(self, stamp_ns: int, tick: int) -> None:
+        """A repeated stamp maps to its newest tick, and keeps it when the older copy ages
+        out of the history."""
         if len(self._stamps) == self._stamps.maxlen:
-            self._ticks.pop(self._stamps[0], None)
+            oldest = self._stamps.popleft()
+            if oldest not in self._stamps:
+                self._ticks.pop(oldest, None)
         self._stamps.append(stamp_ns)
         self._ticks[stamp_ns] = tick
 

@@ -114,6 +114,19 @@ def test_stamp_ticks_exact_near_and_unknown():
     assert ticks.tick_of(T0 + 9 * DT_NS) is None                    # never seen
 
 
+def test_stamp_ticks_repeated_stamp_keeps_its_newest_tick_when_the_older_copy_ages_out():
+    ticks = StampTicks(DT, history=3)
+    ticks.record(T0, 0)
+    ticks.record(T0 + DT_NS, 1)
+    ticks.record(T0, 2)                       # the same stamp again, newer tick
+    assert ticks.tick_of(T0) == 2
+    ticks.record(T0 + 2 * DT_NS, 3)           # the first copy of T0 ages out, not the second
+    assert ticks.tick_of(T0) == 2
+    ticks.record(T0 + 3 * DT_NS, 4)
+    ticks.record(T0 + 4 * DT_NS, 5)           # now the second copy has aged out too
+    assert ticks.tick_of(T0) is None
+
+
 # --------------------------------------------------------------------------- executor
 
 def _plan(logic: ExecutorLogic, k: int, d: int, actions, vmax: float = 4.0):
