@@ -101,6 +101,17 @@ def test_command_timeout_after_more_than_two_ticks():
     assert safety.output(3) == (0.0, COMMAND_TIMEOUT)        # ticks went backwards
 
 
+def test_a_timed_out_command_stays_dead_if_the_ticks_then_go_back_within_its_window():
+    safety = layer(command_timeout_ticks=2)
+    safety.filter_command(1.5, 10)
+    assert safety.output(20) == (0.0, COMMAND_TIMEOUT)
+    # a device restart numbers its ticks from before the timeout: the old command must not
+    # come back to life, only a new one may
+    assert safety.output(11)[0] == 0.0
+    safety.filter_command(-0.5, 11)
+    assert safety.output(11) == (-0.5, None)
+
+
 def test_homing_commands_may_only_push_inwards_while_the_rotor_is_tripped():
     safety = layer(homing_max_voltage_v=1.5)
     safety.check_state((2.0, 0.0), STILL)
