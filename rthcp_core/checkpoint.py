@@ -129,9 +129,12 @@ def _digest(tree: Any) -> str:
             blob(b"S", value.encode("utf-8", "surrogatepass"))
         elif isinstance(value, torch.Tensor):
             blob(b"T", f"{value.dtype}{tuple(value.shape)}".encode())
-            raw = value.detach().contiguous().reshape(-1).view(torch.uint8).numpy()
-            update(struct.pack("<Q", raw.nbytes))
-            update(raw)
+            if value.numel() == 0:      # an empty buffer; torch cannot view it as bytes
+                update(struct.pack("<Q", 0))
+            else:
+                raw = value.detach().contiguous().reshape(-1).view(torch.uint8).numpy()
+                update(struct.pack("<Q", raw.nbytes))
+                update(raw)
         elif type(value) in (list, tuple):
             update((b"L" if type(value) is list else b"U") + struct.pack("<Q", len(value)))
             for item in value:

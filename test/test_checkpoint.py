@@ -32,7 +32,8 @@ def _payload() -> dict:
                    "counts": np.arange(5, dtype=np.uint16),
                    "strided": np.arange(12.0).reshape(3, 4).T,  # not contiguous
                    "big_endian": np.arange(3, dtype=">i4"),
-                   "zero_d": np.array(3.0), "empty": np.zeros((0, 3))},
+                   "zero_d": np.array(3.0), "empty": np.zeros((0, 3)),
+                   "empty_1d": np.zeros(0, dtype=np.int64)},   # an empty buffer's column
         "config": {"td3": {"tau": 0.005, "hidden": [400, 300], "name": "td3", "nan": None},
                    "planner": {"horizon": 5, "warm_start": True, "shape": (2, 3)},
                    1: "int keys survive", "huge": 10 ** 30},
