@@ -201,6 +201,7 @@ class Learner:
             "model": self.model.state_dict(),
             "agent": self.agent.state_dict(),
             "replay": self.real.state_dict(),
+            "imagined": self.imagined.state_dict(),
             # batch sampling and imagination noise go on where they stopped
             "random": {"rng": self.rng.bit_generator.state,
                        "generator": self.generator.get_state()},
@@ -212,24 +213,25 @@ class Learner:
                      "stats": {name: getattr(self.stats, name) for name in _RESUMED_STATS}},
         }
 
-    def _load_replay(self, state: dict) -> None:
-        """D_real as saved; a run resumed with another total_steps has another capacity.
+    @staticmethod
+    def _restored(buffer: ReplayBuffer, state: dict) -> ReplayBuffer:
+        """A buffer as saved; a run resumed with another total_steps has another capacity.
 
         A larger buffer gets the transitions oldest first (the ring order the model fit
         relies on); a smaller one would drop data, so the saved capacity is kept instead.
         """
-        saved_capacity = int(state.get("capacity", self.real.capacity))
-        if saved_capacity >= self.real.capacity:
-            self.real = ReplayBuffer(saved_capacity)
-            self.real.load_state_dict(state)
-        else:
-            saved = ReplayBuffer(saved_capacity)
-            saved.load_state_dict(state)
-            data = saved.arrays()
-            self.real = ReplayBuffer(self.real.capacity)
-            self.real.add_batch(data["state"], data["action"], data["reward"],
-                                data["next_state"], data["terminated"], data["episode_id"])
-        self.stats.real_transitions = len(self.real)
+        saved_capacity = int(state.get("capacity", buffer.capacity))
+        if saved_capacity >= buffer.capacity:
+            restored = ReplayBuffer(saved_capacity)
+            restored.load_state_dict(state)
+            return restored
+        saved = ReplayBuffer(saved_capacity)
+        saved.load_state_dict(state)
+        data = saved.arrays()
+        restored = ReplayBuffer(buffer.capacity)
+        restored.add_batch(data["state"], data["action"], data["reward"],
+                           data["next_state"], data["terminated"], data["episode_id"])
+        return restored
 
     def load_payload(self, payload: dict, with_replay: bool = True) -> dict:
         """Restore networks (and data); returns the payload's meta. Raises on a mismatch."""
@@ -243,12 +245,15 @@ class Learner:
             self.rng.bit_generator.state = payload["random"]["rng"]
             self.generator.set_state(payload["random"]["generator"])
         if with_replay and "replay" in payload:
-            self._load_replay(payload["replay"])
+            self.real = self._restored(self.real, payload["replay"])
+        if with_replay and "imagined" in payload:          # older checkpoints: none
+            self.imagined = self._restored(self.imagined, payload["imagined"])
         self._last_fit_step = int(meta.get("last_fit_step", -1))
         self._last_imagination_step = int(meta.get("last_imagination_step", -1))
         self.stats.version = int(meta.get("version", 0))
         for name, value in meta.get("stats", {}).items():   # older checkpoints: none
             if name in _RESUMED_STATS:
                 setattr(self.stats, name, type(getattr(self.stats, name))(value))
-        self.stats.imagined_transitions = len(self.imagined)    # D_im is not checkpointed
+        self.stats.real_transitions = len(self.real)
+        self.stats.imagined_transitions = len(self.imagined)
         return meta

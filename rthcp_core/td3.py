@@ -8,8 +8,8 @@ min(Q1, Q2), the ROS nodes) can never feed a network unwrapped angles by mistake
 Randomness is owned: the weights are drawn from ``seed`` inside a forked torch RNG (the
 global stream is left untouched) and target-policy-smoothing noise comes from the agent's
 own ``torch.Generator``, which is checkpointed, so after a resume the agent's updates draw
-the noise an uninterrupted run would have. The run as a whole is not repeated bit for bit:
-the controllers' exploration draws, the planner's sampling and D_im start afresh.
+the noise an uninterrupted run would have (the trainer checkpoints the other streams, so a
+resumed run as a whole repeats the uninterrupted one).
 """
 from __future__ import annotations
 

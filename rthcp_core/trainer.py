@@ -48,6 +48,16 @@ class Agent:
     plan_times_s: list
     step_ref: dict                 # the training step, read by the exploration schedule
 
+    def random_state(self) -> dict:
+        """The exploration draws and the planner's sampling, so a resume goes on with them."""
+        return {"exploration": self.controller.rng.bit_generator.state,
+                "planner": self.planner.generator.get_state() if self.planner else None}
+
+    def set_random_state(self, state: dict) -> None:
+        self.controller.rng.bit_generator.state = state["exploration"]
+        if self.planner is not None and state.get("planner") is not None:
+            self.planner.generator.set_state(state["planner"])
+
 
 def build_agent(config: RunConfig, learner: Learner | None = None) -> Agent:
     """Learner + controller; d from the config, or calibrated from measured T_i."""
@@ -132,8 +142,11 @@ def train(config: RunConfig, output_dir: str | Path, progress: bool = True,
     elapsed_wall_s = elapsed_cpu_s = 0.0
     rows: list[dict] = []
     ckpt = latest_checkpoint(out / "checkpoints") if resume else None
+    agent_random: dict | None = None
     if ckpt is not None:
-        meta = learner.load_payload(load_checkpoint(ckpt))
+        payload = load_checkpoint(ckpt)
+        meta = learner.load_payload(payload)
+        agent_random = payload.get("agent_random")          # older checkpoints: none
         step, episode = meta["step"], meta["episode"]
         # the clocks go on from the checkpoint's: wall_s and cpu_s cover the whole run
         elapsed_wall_s, elapsed_cpu_s = meta.get("wall_s", 0.0), meta.get("cpu_s", 0.0)
@@ -144,6 +157,8 @@ def train(config: RunConfig, output_dir: str | Path, progress: bool = True,
     (out / "config.yaml").write_text(yaml.safe_dump(to_dict(config), sort_keys=False))
     agent = build_agent(config, learner)
     agent.step_ref["step"] = step        # a resumed run's exploration noise goes on decaying
+    if agent_random is not None:
+        agent.set_random_state(agent_random)
     sched = config.schedule
     env = make_env(config)
     runner = make_runner(config, agent, env, config.seed + 10)
@@ -182,10 +197,12 @@ def train(config: RunConfig, output_dir: str | Path, progress: bool = True,
         if step >= next_ckpt or done:
             payload = learner.checkpoint_payload(step, episode)
             # what the run adds to the learner's state: the d it planned with (resuming and
-            # evaluating keep it, with_trained_delay) and the time it has taken so far
+            # evaluating keep it, with_trained_delay), the time it has taken so far and the
+            # controller's random draws
             payload["meta"].update(delay_steps=int(agent.delay_steps),
                                    wall_s=time.perf_counter() - t0,
                                    cpu_s=time.process_time() - cpu0)
+            payload["agent_random"] = agent.random_state()
             save_checkpoint(out / "checkpoints" / f"checkpoint_{step:08d}.pt", payload)
             next_ckpt = step + sched.checkpoint_every
         if done:

@@ -211,3 +211,42 @@ def test_a_resumed_run_reports_the_wall_and_cpu_time_of_the_whole_run(tmp_path):
     assert resumed["wall_s"] >= saved["wall_s"] and resumed["cpu_s"] >= saved["cpu_s"]
     rows = list(csv.DictReader((tmp_path / "eval.csv").open()))
     assert [float(r["wall_s"]) for r in rows] == sorted(float(r["wall_s"]) for r in rows)
+
+
+TINY_RTHCP = dataclasses.replace(
+    TINY, algorithm="rthcp",
+    planner=PlannerConfig(population=24, policy_samples=4, elites=4, horizon=3,
+                          torch_compile=False),
+    model=ModelConfig(max_fit_steps=20),
+    schedule=dataclasses.replace(TINY.schedule, model_fit_first=64, model_fit_every=100,
+                                 imagination_every=100, imagination_rollouts=16,
+                                 imagination_horizon=3, imagination_updates=10))
+
+
+@pytest.mark.parametrize("config", [TINY, TINY_RTHCP], ids=["td3", "rthcp"])
+def test_a_resumed_run_repeats_the_uninterrupted_run_bit_for_bit(config, tmp_path):
+    """A run killed after its first checkpoint and resumed ends where the uninterrupted run
+    ends: the same evaluations and the same weights. It did not while the exploration
+    draws, the planner's sampling and D_im restarted at the resume."""
+    import shutil
+    from rthcp_core.checkpoint import latest_checkpoint, load_checkpoint
+    whole, killed = tmp_path / "whole", tmp_path / "killed"
+    train(config, whole, progress=False)
+    shutil.copytree(whole, killed)
+    checkpoints = sorted((killed / "checkpoints").glob("*.pt"))
+    assert len(checkpoints) == 2
+    checkpoints[-1].unlink()
+    train(config, killed, progress=False)
+
+    def evaluations(out):
+        return [(r["step"], r["eval_return_mean"]) for r in csv.DictReader((out / "eval.csv").open())]
+    assert evaluations(killed) == evaluations(whole)
+    a = load_checkpoint(latest_checkpoint(whole / "checkpoints"))
+    b = load_checkpoint(latest_checkpoint(killed / "checkpoints"))
+    assert a["meta"]["step"] == b["meta"]["step"]
+    for part in ("agent", "model"):
+        for name, tensor in a[part].items():
+            if hasattr(tensor, "shape"):
+                assert (tensor == b[part][name]).all(), f"{part}.{name} differs"
+    for name in ("state", "action", "next_state"):
+        np.testing.assert_array_equal(a["imagined"][name], b["imagined"][name])
