@@ -99,3 +99,138 @@ def test_a_machine_too_slow_in_every_calibration_is_refused_naming_the_horizon()
         calibrated_delay(_measurements(300.0, 200.0, 130.0), horizon=5, period_s=0.02)
     with pytest.raises(InvalidInput, match="attempts"):
         calibrated_delay(_measurements(1.0), horizon=5, period_s=0.02, attempts=0)
+
+
+@pytest.mark.parametrize("t_i_s, period_s, expected", [(0.58, 0.02, 30), (0.145, 0.005, 30)])
+def test_he_min_counts_exact_multiples_that_float_division_lands_just_below(
+        t_i_s, period_s, expected) -> None:
+    assert t_i_s / period_s < expected - 1            # 28.999... in floats
+    assert he_min(t_i_s, period_s) == expected
+
+
+# ------------------------------------------------ the timing loops, on a scripted clock
+
+class _Clock:
+    """perf_counter that moves only when the fake work says so (milliseconds)."""
+
+    def __init__(self) -> None:
+        self.now_s = 0.0
+        self.slept_s: list[float] = []
+
+    def perf_counter(self) -> float:
+        return self.now_s
+
+    def advance(self, ms: float) -> None:
+        self.now_s += ms / 1e3
+
+    def sleep(self, seconds: float) -> None:
+        self.slept_s.append(seconds)
+
+
+#: 100 timed plans: 94 of 10 ms, 5 of 45 ms, 1 of 150 ms (the update adds 2 ms to each)
+_PLAN_MS = [10.0] * 47 + [45.0] * 5 + [10.0] * 47 + [150.0]
+
+
+class _ScriptedPlanner:
+    def __init__(self, clock: _Clock, warmup: int, plan_ms) -> None:
+        self.clock, self.warmup_plans, self.plan_ms = clock, warmup, list(plan_ms)
+        self.warmed, self.pending_sizes, self.states, self.calls = [], [], [], 0
+
+    def warmup(self, pending_steps: int) -> None:
+        self.warmed.append(pending_steps)
+
+    def plan(self, state, pending):
+        self.states.append(list(state))
+        self.pending_sizes.append(len(pending))
+        # warm-up plans are slow (compilation) and must not enter the statistics
+        self.clock.advance(500.0 if self.calls < self.warmup_plans
+                           else self.plan_ms[self.calls - self.warmup_plans])
+        self.calls += 1
+
+
+def test_table_row_statistics_on_known_times(monkeypatch) -> None:
+    import numpy as np
+    from rthcp_core import calibrate
+    clock = _Clock()
+    monkeypatch.setattr(calibrate, "time", clock)
+    made = []
+
+    def factory(horizon: int) -> _ScriptedPlanner:
+        made.append(_ScriptedPlanner(clock, 5, _PLAN_MS))
+        return made[-1]
+
+    (row,) = measure_inference_time(factory, horizons=(4,), n=100, period_s=0.02,
+                                    pending_steps=3, warmup=5,
+                                    update=lambda: clock.advance(2.0), seed=1)
+    times_ms = np.array(_PLAN_MS) + 2.0
+    assert row["mean_ms"] == pytest.approx(times_ms.mean())
+    assert row["std_ms"] == pytest.approx(times_ms.std())
+    assert row["p50_ms"] == pytest.approx(12.0)
+    assert row["p99_ms"] == pytest.approx(np.percentile(times_ms, 99))   # 47 + 1.05 ms
+    assert row["max_ms"] == pytest.approx(152.0)
+    assert row["he_min"] == 3 and row["he_min_mean"] == 1       # 48.05 ms vs 15.15 ms
+    planner = made[0]
+    assert planner.warmed == [3] and set(planner.pending_sizes) == {3}
+    with pytest.raises(InvalidInput, match="n = 0"):
+        measure_inference_time(factory, horizons=(4,), n=0)
+    # the plan inputs follow the seed
+    again = _ScriptedPlanner(clock, 5, _PLAN_MS)
+    other = _ScriptedPlanner(clock, 5, _PLAN_MS)
+    measure_inference_time(lambda h: again, horizons=(4,), n=100, warmup=5, seed=1)
+    measure_inference_time(lambda h: other, horizons=(4,), n=100, warmup=5, seed=2)
+    assert again.states == planner.states and other.states != planner.states
+
+
+def test_bench_plan_times_planner_and_floor_apart_with_the_plan_settings(monkeypatch) -> None:
+    import dataclasses
+
+    import torch
+    from rthcp_core import calibrate
+    clock, floors, threads = _Clock(), [], []
+    warmup, n = 3, 8
+
+    class Planner(_ScriptedPlanner):
+        def __init__(self, model, agent, cfg, task, seed) -> None:
+            super().__init__(clock, warmup, [3.0] * n)
+
+        def plan(self, state, pending):
+            threads.append(torch.get_num_threads())
+            super().plan(state, pending)
+
+    def floor(agent, feats, iterations, bfloat16):
+        floors.append((feats.shape[0], iterations, bfloat16))
+        clock.advance(200.0 if len(floors) <= warmup else 1.0)
+
+    monkeypatch.setattr(calibrate, "time", clock)
+    monkeypatch.setattr(calibrate, "HybridPlanner", Planner)
+    monkeypatch.setattr(calibrate, "_floor", floor)
+    cfg = dataclasses.replace(TINY, dtype="bfloat16", iterations=4, threads=1)
+    before = torch.get_num_threads()
+    torch.set_num_threads(2)
+    try:
+        out = bench_plan(cfg, td3_cfg=TINY_NETS, n=n, warmup=warmup)
+        assert torch.get_num_threads() == 2                  # the caller's threads are back
+    finally:
+        torch.set_num_threads(before)
+    assert threads == [1] * (n + warmup)                     # the planner ran on cfg.threads
+    assert floors == [(16, 4, True)] * (n + warmup)
+    assert out["p50_ms"] == out["p99_ms"] == out["max_ms"] == pytest.approx(3.0)
+    assert out["floor_ms"] == out["floor_p99_ms"] == pytest.approx(1.0)
+    assert out["ratio"] == pytest.approx(3.0)
+
+
+def test_calibration_accepts_d_equal_to_the_horizon_and_pauses_between_attempts(
+        monkeypatch) -> None:
+    from rthcp_core import calibrate
+    clock = _Clock()
+    monkeypatch.setattr(calibrate, "time", clock)
+    d, rows = calibrated_delay(_measurements(90.0), horizon=5, period_s=0.02, pause_s=2.0)
+    assert d == 5 and len(rows) == 1 and clock.slept_s == []        # 90 ms -> d = 5 = H^p
+    d, rows = calibrated_delay(_measurements(300.0, 200.0, 15.0), horizon=5, period_s=0.02,
+                               pause_s=2.0)
+    assert d == 1 and clock.slept_s == [2.0, 2.0]
+
+
+def test_refusal_names_the_smallest_d_of_all_attempts():
+    with pytest.raises(ConfigError, match=r"calibrated d = 7 in all 3"):
+        calibrated_delay(_measurements(130.0, 300.0, 200.0), horizon=5, period_s=0.02)

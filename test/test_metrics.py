@@ -37,3 +37,39 @@ def test_reports_are_strict_json_with_null_where_a_figure_does_not_exist():
                                          "finite_fraction": pytest.approx(2 / 3)}
     assert parsed["loss"] is None and parsed["steps"] == 7 and parsed["ok"] is True
     assert parsed["returns"] == [1.5, 2.5] and "object" in parsed["path"]
+
+
+def test_upright_means_within_0_3_rad_of_pi_either_side_and_the_tolerance_is_honoured():
+    from rthcp_core.metrics import swing_up_tick
+    states = np.zeros((5, 4))
+    states[:, 1] = [0.0, math.pi - 0.35, -math.pi - 0.35, -math.pi + 0.25, math.pi]
+    assert swing_up_tick(states) == 3                       # 0.35 away is not upright yet
+    assert swing_up_tick(states, tolerance_rad=0.4) == 1
+    assert swing_up_tick(states, tolerance_rad=0.25) == 3   # the boundary counts as upright
+    assert swing_up_tick(states, tolerance_rad=0.1) == 4
+
+
+def test_swing_up_time_uses_the_given_period_and_a_failure_is_inf_everywhere():
+    states = np.zeros((4, 4))
+    states[2:, 1] = math.pi
+    assert episode_metrics(states, 0.05)["swing_up_time_s"] == pytest.approx(0.1)
+    never = episode_metrics(np.zeros((5, 4)), 0.02)
+    assert math.isinf(never["rotor_deviation_max_rad"])      # not 0 rad, the best figure
+    assert math.isinf(never["rotor_deviation_mean_rad"])
+
+
+def test_summarise_gives_mean_and_population_std_and_nan_without_episodes():
+    s = summarise([1.0, 2.0, 6.0])
+    assert s == {"mean": pytest.approx(3.0), "std": pytest.approx(math.sqrt(14 / 3))}
+    empty = summarise([])
+    assert math.isnan(empty["mean"]) and math.isnan(empty["std"])
+
+
+def test_report_json_is_strict_inside_tuples_arrays_numpy_floats_and_keeps_types():
+    report = {"pair": (1.0, math.inf), "returns": np.array([np.nan, 2.0]),
+              "f32": np.float32(1.5), "f32_inf": np.float32(np.inf), "flag": True,
+              np.int64(3): "horizon"}
+    parsed = _strict_loads(report_json(report))
+    assert parsed["pair"] == [1.0, None] and parsed["returns"] == [None, 2.0]
+    assert parsed["f32"] == 1.5 and parsed["f32_inf"] is None
+    assert parsed["flag"] is True and parsed["3"] == "horizon"

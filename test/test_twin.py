@@ -290,3 +290,61 @@ def test_make_env_uses_the_run_config():
     assert env.twin is config.twin and env.task.episode_steps == 3
     env.reset(seed=config.seed)
     assert [env.step(np.zeros(1, np.float32))[3] for _ in range(3)] == [False, False, True]
+
+
+# --------------------------------------------------------------------- sensing, in detail
+
+def test_observed_rates_are_the_robot_filter_of_the_observed_angles():
+    """The agent's rates come from the robot's filter run on what the encoder reported (not
+    on the true angles), primed at reset with the true rates; noise alone already makes
+    them inexact."""
+    from rthcp_core.sensing import VelocityFilter
+    actions = _actions(40, seed=6)
+    noise_only = dataclasses.replace(IDEAL, angle_noise_counts=DEFAULT.angle_noise_counts)
+    for twin in (DEFAULT, noise_only):
+        observed, true = _rollout(twin, actions)
+        filt = VelocityFilter(TaskConfig().period_s, twin.velocity_cutoff_rad_s)
+        filt.reset(observed[0, :2], true[0, 2:])
+        expected = np.array([filt.update(angles) for angles in observed[1:, :2]])
+        np.testing.assert_allclose(observed[1:, 2:], expected, rtol=0, atol=1e-12)
+        assert np.abs(observed[1:, 2:] - true[1:, 2:]).max() > 1e-3, twin
+
+
+def test_default_twin_reports_whole_encoder_counts():
+    """Noise perturbs the angle before the encoder counts it: readings stay on the grid."""
+    observed, _ = _rollout(DEFAULT, _actions(20, seed=7))
+    counts = observed[:, :2] / (2.0 * math.pi / DEFAULT.encoder_counts)
+    np.testing.assert_allclose(counts, np.rint(counts), rtol=0, atol=1e-9)
+
+
+def test_angle_noise_is_in_counts_of_the_configured_encoder_and_independent_per_angle():
+    coarse = dataclasses.replace(IDEAL, encoder_counts=512, angle_noise_counts=30.0)
+    observed, true = _rollout(coarse, _actions(40, seed=8))
+    error_counts = (observed[1:, :2] - true[1:, :2]) / (2.0 * math.pi / 512)
+    assert 20.0 < error_counts.std() < 40.0       # 30 counts of a 512-count encoder
+    assert abs(np.corrcoef(error_counts[:, 0], error_counts[:, 1])[0, 1]) < 0.5
+
+
+def test_reward_is_paid_on_the_measured_state_and_the_clipped_action():
+    from rthcp_core import task as task_fn
+    env = FurutaTwinEnv()
+    env.reset(seed=0, options={"state": SWING})
+    actions = np.random.default_rng(9).uniform(-3.0, 3.0, size=(30, 1))
+    for a in actions:
+        obs, reward, _, _, _ = env.step(a)
+        clipped = float(np.clip(a[0], -1.0, 1.0))
+        assert reward == pytest.approx(float(task_fn.reward(obs, clipped)), rel=1e-12)
+
+
+def test_rotor_dry_friction_does_not_depend_on_the_sliding_speed():
+    """Coulomb friction: once sliding (|theta_dot| >> 0.05 rad/s) the rotor loses the same
+    speed per tick whether it turns slowly or fast."""
+    params = FurutaParams(back_emf_v_s_per_rad=0.0)
+    dry = dataclasses.replace(IDEAL, rotor_coulomb_nm=DEFAULT.rotor_coulomb_nm)
+    losses = []
+    for speed in (0.6, 2.4):
+        _, true = _rollout(dry, np.zeros((1, 1), np.float32), np.array([0.0, 0.0, speed, 0.0]),
+                           params)
+        losses.append(speed - true[1, 2])
+    assert losses[0] > 0.1
+    assert losses[0] == pytest.approx(losses[1], rel=0.01)
