@@ -35,9 +35,12 @@ _RATIO_EPS = 1e-9
 
 def he_min(t_i_s: float, period_s: float) -> int:
     """H_e,min = int(T_i / dt) + 1 (paper Sec. IV-A): e.g. 36 ms at 20 ms -> 2, 40 ms -> 3."""
-    if not (isinstance(t_i_s, (int, float)) and math.isfinite(t_i_s) and t_i_s >= 0):
+    real = (int, float, np.integer, np.floating)       # a numpy percentile is a number too
+    if not (isinstance(t_i_s, real) and not isinstance(t_i_s, bool)
+            and math.isfinite(t_i_s) and t_i_s >= 0):
         raise InvalidInput(f"t_i_s = {t_i_s!r}: must be a finite time >= 0")
-    if not (isinstance(period_s, (int, float)) and math.isfinite(period_s) and period_s > 0):
+    if not (isinstance(period_s, real) and not isinstance(period_s, bool)
+            and math.isfinite(period_s) and period_s > 0):
         raise InvalidInput(f"period_s = {period_s!r}: must be a finite period > 0")
     return int(math.floor(t_i_s / period_s + _RATIO_EPS)) + 1
 

@@ -3,6 +3,7 @@ from __future__ import annotations
 
 import json
 
+import numpy as np
 import pytest
 
 from rthcp_core.calibrate import (bench_plan, calibrated_delay, format_table, he_min,
@@ -30,6 +31,13 @@ def test_he_min_is_int_of_ti_over_dt_plus_one(t_i_ms, expected) -> None:
 def test_he_min_refuses_bad_times(t_i_s, period_s) -> None:
     with pytest.raises(InvalidInput):
         he_min(t_i_s, period_s)
+
+
+def test_he_min_takes_numpy_numbers_and_refuses_a_bool() -> None:
+    assert he_min(np.percentile(np.array([0.036]), 99), np.float32(0.02)) == 2
+    assert he_min(np.float32(0.036), 0.02) == 2
+    with pytest.raises(InvalidInput, match="t_i_s = True"):
+        he_min(True, 0.02)
 
 
 def _tiny_planner() -> HybridPlanner:
