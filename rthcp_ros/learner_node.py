@@ -227,7 +227,8 @@ class LearnerNode(Node):
             return
         step = len(self.learner.real)
         payload = self.learner.checkpoint_payload(step, self.episodes)
-        payload.pop("replay", None)          # the bags are the replay buffer's source
+        payload.pop("replay", None)          # the bags are the replay buffer's source, and
+        payload.pop("imagined", None)        # D_im is not resumed here: the planner loads less
         payload["ros"] = {"learned_splits": sorted(self.learned | self.replay_only),
                           "episodes": self.episodes}
         path = save_checkpoint(checkpoint_path(self.checkpoint_dir, step), payload)

@@ -11,7 +11,7 @@ import numpy as np
 
 from rthcp_core.bag import EPISODE_TOPIC, EPISODE_TYPE, JOINT_STATE_TYPE, BagWriter, \
     EpisodeEvent, encode_episode_event, encode_joint_state, read_split_safely
-from rthcp_core.checkpoint import list_checkpoints
+from rthcp_core.checkpoint import list_checkpoints, load_checkpoint
 from rthcp_core.config import RunConfig
 from rthcp_core.ros_logic import joint_state_fields
 from rthcp_core.twin import make_env
@@ -109,6 +109,8 @@ def test_learner_skips_a_damaged_split_recovers_a_crash_left_one_and_resumes(gra
     assert probe.diag("planner", "checkpoint_version") == planner_version   # keeps weights
     saved = list_checkpoints(ckpts)
     assert saved
+    handed_over = load_checkpoint(saved[-1][1])     # networks and counters; no data
+    assert "replay" not in handed_over and "imagined" not in handed_over
 
     graph.start("learner", *args, name="learner2")
     assert graph.wait_log("learner2", "resumed from"), graph.procs["learner2"].log()[-3000:]
