@@ -454,6 +454,14 @@ def test_a_device_of_another_version_refuses_a_version_1_host(lib):
         Fault(FaultCode.VERSION_MISMATCH, "Config before a matching Hello")]
 
 
+def test_the_arduino_sketch_carries_the_tested_core():
+    """Arduino compiles only the sketch's folder, so it holds copies of the core: they
+    must be the files tested here (`make -C firmware arduino-sync` refreshes them)."""
+    sketch = FIRMWARE / "arduino" / "rthcp_furuta"
+    for name in ("rthcp_device.c", "rthcp_device.h"):
+        assert (sketch / name).read_bytes() == (FIRMWARE / name).read_bytes(), name
+
+
 # --------------------------------------------------------------------------- end to end
 
 @pytest.fixture(scope="module")

@@ -14,7 +14,7 @@
  * --protocol-version: announce this version (to see a host refuse a mismatch);
  * --ticks: stop after N ticks (0, the default: until SIGINT/SIGTERM).
  *
- * POSIX only (Linux, macOS). Build: see ../Makefile.
+ * POSIX with clock_nanosleep: Linux (macOS has none). Build: see ../Makefile.
  */
 #define _XOPEN_SOURCE 600   /* posix_openpt, grantpt, unlockpt, ptsname, clock_nanosleep */
 
