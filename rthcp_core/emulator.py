@@ -113,6 +113,10 @@ class FirmwareEmulator:
         self._reset_firmware()
         self._master: int | None = None
         self._slave: int | None = None
+        # set again by run(); defined here so the firmware logic can be driven without it
+        self._obs = np.zeros(4)
+        self._t0 = 0.0
+        self._step_at = math.inf
 
     # ---------------------------------------------------------------- public API
 
@@ -331,6 +335,10 @@ class FirmwareEmulator:
                 self._fault(proto.FaultCode.BAD_CONFIG, problem)
                 return
             self._config = msg
+            # a new Config starts from 0 V: the watchdog arms only with the next Command,
+            # so the previous one would otherwise drive the motor unguarded
+            self._command_mv = 0
+            self._clamped = False
             self._last_command_s = None
             self._watchdog_tripped = False
             self._not_configured_reported = False

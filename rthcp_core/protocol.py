@@ -277,8 +277,8 @@ class StreamParser:
     """Bytes from the line, in any chunking, to whole messages.
 
     A candidate frame is refused as soon as its header shows it cannot be valid (unknown
-    type, oversize or wrong length), otherwise once its CRC fails; the parser then steps
-    one byte past that start byte and searches again, so a good frame that follows garbage
+    type, oversize or wrong length), otherwise once its CRC fails or its payload is not a
+    valid message; the parser then steps one byte past that start byte and searches again, so a good frame that follows garbage
     is found (at the latest once the bytes a false candidate claimed have arrived).
     """
     max_payload: int = MAX_PAYLOAD
@@ -358,9 +358,9 @@ class StreamParser:
             try:
                 msg = decode_payload(kind, bytes(buf[pos + HEADER_SIZE:body_end]))
             except (ValueError, struct.error):   # InvalidInput is a ValueError
-                stats.malformed += 1
-                self._skip(frame_end - pos)
-                pos = frame_end
+                stats.malformed += 1              # refused like a bad CRC: a frame may hide
+                self._skip(1)                     # inside it (the README's rule)
+                pos += 1
                 continue
             out.append(msg)
             stats.frames += 1

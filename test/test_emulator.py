@@ -384,3 +384,27 @@ def test_a_device_that_stops_taking_bytes_is_a_write_timeout():
         port.close()
         os.close(master)
         os.close(slave)
+
+
+def test_a_new_config_starts_from_zero_volts_with_the_watchdog_unarmed():
+    """A Config (a reconnecting host) must not leave the previous Command driving the
+    motor: the watchdog only arms with the next Command, so nothing would ever stop it.
+    The firmware logic is driven directly on a virtual clock (no thread, no pty)."""
+    from rthcp_core.protocol import Command, Config, Hello
+    emu = FirmwareEmulator(seed=0)
+    emu.state_log = {}
+    try:
+        emu._handle(Hello(1, "rthcp-host"), 0.0)
+        emu._handle(Config(2048, 4000, 100), 0.0)
+        emu._handle(Command(1, 6000), 0.01)
+        emu._tick(0.02)
+        assert emu.state_log[0].applied_voltage_mv == 4000
+        assert emu.state_log[0].flags & StatusFlag.CLAMPED
+        emu._handle(Config(2048, 4000, 100), 0.03)
+        for k, now in enumerate((0.04, 0.5, 1.0), start=1):
+            emu._tick(now)
+            state = emu.state_log[k]
+            assert state.applied_voltage_mv == 0, (now, state)
+            assert not state.flags & (StatusFlag.CLAMPED | StatusFlag.WATCHDOG), (now, state)
+    finally:
+        emu.stop()

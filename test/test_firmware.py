@@ -292,13 +292,14 @@ def test_a_frame_inside_the_bytes_a_false_start_claimed_is_found(lib):
 def test_a_valid_frame_inside_a_crc_valid_malformed_frame_is_found(lib):
     """README: a payload that is not a valid message is refused like a bad CRC, dropping
     only its start byte. Here a Hello whose name holds a Command frame (0xA5 is not
-    printable) passes its CRC; the C parser then finds the Command inside it. (The Python
-    StreamParser skips the whole malformed frame instead, so it does not.)"""
+    printable) passes its CRC; the C parser then finds the Command inside it, as
+    StreamParser does."""
     command = encode(Command(9, 300))
     payload = bytes((1, 0, 1, 0)) + command + b"\0" * (proto.NAME_SIZE - len(command))
     body = bytes((0xA5, proto.MsgType.HELLO, len(payload))) + payload
     hello = body + proto.crc16(body).to_bytes(2, "little")
     assert CParser(lib).feed(hello + encode(Config())) == [Command(9, 300), Config()]
+    assert StreamParser().feed(hello + encode(Config())) == [Command(9, 300), Config()]
 
 
 # --------------------------------------------------------------------------- device

@@ -161,6 +161,18 @@ def test_crc_good_but_invalid_payload_is_malformed():
     assert parser.stats.malformed == 1
 
 
+def test_a_valid_frame_inside_a_crc_good_malformed_frame_is_found():
+    """README: such a frame is refused like a bad CRC, dropping only its start byte; a
+    Hello whose name holds a Command frame (0xA5 is not printable) hides that Command."""
+    command = encode(Command(9, 300))
+    payload = bytes([1, 0, 1, 0]) + command + b"\0" * (proto.NAME_SIZE - len(command))
+    body = bytes([proto.START_BYTE, proto.MsgType.HELLO, len(payload)]) + payload
+    hello = body + proto.crc16(body).to_bytes(2, "little")
+    out, parser = parse(hello + encode(Command(10, 0)))
+    assert out == [Command(9, 300), Command(10, 0)]
+    assert parser.stats.malformed == 1
+
+
 # ------------------------------------------------------------------ properties
 
 @PROPS
