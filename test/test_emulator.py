@@ -17,6 +17,7 @@ from rthcp_core.config import SafetyConfig, SerialConfig
 from rthcp_core.emulator import FaultInjection, FirmwareEmulator, main
 from rthcp_core.protocol import StatusFlag
 from rthcp_core.safety import OVER_VOLTAGE, ROTOR_LIMIT, HomingRoutine, SafetyLayer
+from serial_helpers import stream
 
 # Real 50 Hz clocks over a pty: on a CPU-starved machine (two loaded cores) a deadline can
 # be missed once. A real defect fails all three tries.
@@ -69,18 +70,6 @@ def read_after_fault(backend, before, inject, n):
         else:
             after.append(samples[0])
     return before, after, empty
-
-
-def stream(backend, n, voltage_v=None, timeout_s=1.0):
-    """Read n samples, writing ``voltage_v`` after each (None: write nothing)."""
-    samples = []
-    while len(samples) < n:
-        sample = backend.read(timeout_s)
-        assert sample is not None, f"no State within {timeout_s} s: {backend.diagnostics()}"
-        samples.append(sample)
-        if voltage_v is not None:
-            backend.write(voltage_v)
-    return samples
 
 
 def wait_until(predicate, timeout_s=1.0):

@@ -22,6 +22,7 @@ from rthcp_core.config import SerialConfig
 from rthcp_core.emulator import HARDWARE_MAX_MV, _config_problem
 from rthcp_core.protocol import (Command, Config, Fault, FaultCode, Hello, State, StatusFlag,
                                  StreamParser, encode)
+from serial_helpers import stream
 
 CC = shutil.which("cc")
 pytestmark = pytest.mark.skipif(CC is None, reason="no C compiler ('cc' not on PATH): "
@@ -455,14 +456,6 @@ def test_a_device_of_another_version_refuses_a_version_1_host(lib):
         Fault(FaultCode.VERSION_MISMATCH, "Config before a matching Hello")]
 
 
-def test_the_arduino_sketch_carries_the_tested_core():
-    """Arduino compiles only the sketch's folder, so it holds copies of the core: they
-    must be the files tested here (`make -C firmware arduino-sync` refreshes them)."""
-    sketch = FIRMWARE / "arduino" / "rthcp_furuta"
-    for name in ("rthcp_device.c", "rthcp_device.h"):
-        assert (sketch / name).read_bytes() == (FIRMWARE / name).read_bytes(), name
-
-
 # --------------------------------------------------------------------------- end to end
 
 @pytest.fixture(scope="module")
@@ -481,17 +474,6 @@ def pty_device(build):
 def backend_on(port, **overrides) -> SerialBackend:
     overrides.setdefault("watchdog_ms", 2000)   # a starved host must not trip it by accident
     return SerialBackend(SerialConfig(port=port, **overrides), max_voltage_v=4.0)
-
-
-def stream(backend, n, voltage_v=None, timeout_s=1.0):
-    samples = []
-    while len(samples) < n:
-        sample = backend.read(timeout_s)
-        assert sample is not None, f"no State within {timeout_s} s: {backend.diagnostics()}"
-        samples.append(sample)
-        if voltage_v is not None:
-            backend.write(voltage_v)
-    return samples
 
 
 @REALTIME

@@ -2,10 +2,10 @@
  * rthcp_furuta.ino: the rthcp reference firmware on an Arduino-class board.
  *
  * UNTESTED: this sketch has never been compiled in the rthcp repository (it has no Arduino
- * toolchain) and never run on hardware. The protocol logic (rthcp_device.c/.h next to this
- * file, byte-identical copies of firmware/rthcp_device.c/.h: `make -C firmware
- * arduino-sync` copies them, test/test_firmware.py checks they match) is tested on a PC
- * against the Python host. Only the hardware part below is new here: keep it thin, and
+ * toolchain) and never run on hardware. The protocol logic is firmware/rthcp_device.c/.h,
+ * tested on a PC against the Python host. Arduino compiles only this folder: copy those two
+ * files here before building (`make -C firmware arduino-sync`, or by hand; the copies are
+ * not kept in git, so there is one core and it is the tested one). Only the hardware part below is new here: keep it thin, and
  * check pins, encoder directions and the motor's sign on the bench with the motor
  * disconnected before anything else.
  *
