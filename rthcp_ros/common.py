@@ -23,6 +23,7 @@ from typing import Any, Callable, Mapping, Sequence
 import rclpy
 from diagnostic_msgs.msg import DiagnosticArray, DiagnosticStatus, KeyValue
 from rcl_interfaces.msg import ParameterDescriptor
+from rclpy.duration import Duration
 from rclpy.executors import ExternalShutdownException, MultiThreadedExecutor, \
     SingleThreadedExecutor
 from rclpy.node import Node
@@ -348,10 +349,30 @@ def run_node(prog: str, summary: str, params_cls: type, run_sections: Sequence[s
             close = getattr(node, "close", None)
             if close is not None:
                 close()
+            flush_publishers(node)
             node.destroy_node()
         if rclpy.ok():
             rclpy.try_shutdown()
     return status
+
+
+#: how long a stopping node waits for its last messages to be acknowledged
+FLUSH_TIMEOUT_S = 1.0
+
+
+def flush_publishers(node: Node, timeout_s: float = FLUSH_TIMEOUT_S) -> bool:
+    """Wait until every reliable subscriber has acknowledged what this node published.
+
+    A node that exits at once takes its unacknowledged messages with it: the executor's
+    last commands, stopped after the bridge, were missing from a recorder that was still
+    running. Returns whether everything was acknowledged within ``timeout_s`` in all.
+    """
+    deadline = time.monotonic() + timeout_s
+    acked = True
+    for publisher in node.publishers:
+        left_s = max(0.0, deadline - time.monotonic())
+        acked = publisher.wait_for_all_acked(Duration(nanoseconds=int(left_s * 1e9))) and acked
+    return acked
 
 
 def monotonic_ns() -> int:
