@@ -278,8 +278,9 @@ class StreamParser:
 
     A candidate frame is refused as soon as its header shows it cannot be valid (unknown
     type, oversize or wrong length), otherwise once its CRC fails or its payload is not a
-    valid message; the parser then steps one byte past that start byte and searches again, so a good frame that follows garbage
-    is found (at the latest once the bytes a false candidate claimed have arrived).
+    valid message; the parser then steps one byte past that start byte and searches again,
+    so a good frame that follows garbage is found (at the latest once the bytes a false
+    candidate claimed have arrived).
     """
     max_payload: int = MAX_PAYLOAD
     stats: ParserStats = field(default_factory=ParserStats)
