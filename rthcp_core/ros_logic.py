@@ -190,27 +190,27 @@ class StampTicks:
 
     def __init__(self, period_s: float, history: int = 512) -> None:
         self.tolerance_ns = int(0.5 * period_s * NS_PER_S)
-        self._stamps: deque[int] = deque(maxlen=history)
+        self._stamps: deque[tuple[int, int]] = deque(maxlen=history)   # (stamp, tick)
         self._ticks: dict[int, int] = {}
 
     def record(self, stamp_ns: int, tick: int) -> None:
         """A repeated stamp maps to its newest tick, and keeps it when the older copy ages
         out of the history."""
         if len(self._stamps) == self._stamps.maxlen:
-            oldest = self._stamps.popleft()
-            if oldest not in self._stamps:
-                self._ticks.pop(oldest, None)
-        self._stamps.append(stamp_ns)
+            oldest_ns, oldest_tick = self._stamps.popleft()
+            if self._ticks.get(oldest_ns) == oldest_tick:
+                del self._ticks[oldest_ns]
+        self._stamps.append((stamp_ns, tick))
         self._ticks[stamp_ns] = tick
 
     def tick_of(self, stamp_ns: int) -> int | None:
         tick = self._ticks.get(stamp_ns)
         if tick is not None or not self._stamps:
             return tick
-        if stamp_ns < self._stamps[0] - self.tolerance_ns:
+        if stamp_ns < self._stamps[0][0] - self.tolerance_ns:
             return None
-        best = min(self._stamps, key=lambda s: abs(s - stamp_ns))
-        return self._ticks[best] if abs(best - stamp_ns) <= self.tolerance_ns else None
+        best_ns = min((s for s, _ in self._stamps), key=lambda s: abs(s - stamp_ns))
+        return self._ticks[best_ns] if abs(best_ns - stamp_ns) <= self.tolerance_ns else None
 
 
 class ExecutorLogic:
