@@ -237,9 +237,12 @@ except ImportError:  # pragma: no cover
 COUNTERS = ("states", "commands", "writes_dropped", "seq_gaps", "missed_ticks",
             "outage_missed_ticks", "seq_resets", "duplicate_states", "watchdog_states",
             "outages", "stalls", "stall_recoveries", "reconnect_attempts", "reconnects",
-            "device_restarts", "states_before_handshake", "unexpected_messages",
-            "polled_reads")
+            "device_restarts", "late_hellos", "states_before_handshake",
+            "unexpected_messages", "polled_reads")
 _RETRANSMIT_S = 0.1       # resend an unanswered Hello/Config this often during a handshake
+#: across an outage the device's clock and the host's must have moved on by the same time,
+#: within this (transport delays) plus drift, for the stream to go on (SerialBackend doc)
+_SAME_SESSION_TOLERANCE_S = 0.5
 _LIVE: "weakref.WeakSet[SerialBackend]" = weakref.WeakSet()
 
 
@@ -264,9 +267,12 @@ class SerialBackend:
 
     Missed ticks are device ticks never delivered: in-stream sequence gaps, and across an
     outage the sequence jump from the last State before it to the first one after it. A
-    device that restarted meanwhile (Hello while streaming, States without CONFIGURED, or
-    sequence or device time going back) numbers its ticks from 0 at boot, so its ``seq``
-    is the count of its ticks that were missed.
+    device that restarted meanwhile numbers its ticks from 0 at boot, so its ``seq`` is the
+    count of its ticks that were missed. A restart shows as States without CONFIGURED, as
+    sequence or device time going back, or, across an outage, as device time that moved
+    on by less than the host's clock did (a device up for longer since its restart than
+    before it). A Hello while streaming is no restart: the device only ever answers Hello,
+    so it is a late answer to one the host resent just before it reopened the port.
     """
 
     def __init__(self, config: SerialConfig | None = None, max_voltage_v: float = 4.0,
@@ -295,6 +301,7 @@ class SerialBackend:
         self._restarted = False               # ... of a device that restarted meanwhile
         self._last_seq: int | None = None     # kept across outages for missed_ticks
         self._last_device_us = 0
+        self._last_state_rx_s = 0.0
         self._last_rx = 0.0
         self._state_due_s: float | None = None   # when the next State should arrive
         self._phase_deadline = 0.0
@@ -651,8 +658,9 @@ class SerialBackend:
                 f"{'.'.join(map(str, hello.firmware_version))} speaks protocol version "
                 f"{hello.protocol_version}, this host speaks {proto.PROTOCOL_VERSION}; "
                 "flash the matching firmware or install the matching rthcp")
-        if self.phase in ("streaming", "stalled"):   # the device restarted: configure it again
-            self._device_restarted()
+        if self.phase in ("streaming", "stalled"):   # a late answer (class doc)
+            self.counters["late_hellos"] += 1
+            return
         self.phase = "config"
         self._phase_deadline = now + self.config.handshake_timeout_s
         self._send(self.requested_config)
@@ -687,20 +695,25 @@ class SerialBackend:
         self._fresh = True
         self._restarted = True
 
-    def _classify(self, state: proto.State) -> tuple[int, bool] | None:
+    def _classify(self, state: proto.State, rx_s: float) -> tuple[int, bool] | None:
         """(ticks lost since the previous delivered State, whether a new device session
         began), or None for a duplicate. The session continues when seq and device time both
-        moved forward and the device did not announce a restart; a new one counts from 0."""
+        moved forward, the device did not lose its Config and, across an outage, device
+        time moved on as far as host time did (class doc); a new one counts from 0."""
         last = self._last_seq
         if last is None:                          # the first State ever: nothing before it
             return 0, True
         gap = (state.seq - last) & 0xFFFFFFFF
         if gap == 0 and state.device_time_us == self._last_device_us and not self._restarted:
             return None
-        if not self._restarted and 0 < gap <= 0x7FFFFFFF and \
-                state.device_time_us > self._last_device_us:
-            return gap - 1, False
-        return state.seq, True
+        forward = not self._restarted and 0 < gap <= 0x7FFFFFFF and \
+            state.device_time_us > self._last_device_us
+        if forward and self._fresh:
+            device_s = (state.device_time_us - self._last_device_us) * 1e-6
+            host_s = rx_s - self._last_state_rx_s
+            forward = abs(host_s - device_s) <= \
+                _SAME_SESSION_TOLERANCE_S + self._clock.drift * abs(host_s)
+        return (gap - 1, False) if forward else (state.seq, True)
 
     def _on_state(self, state: proto.State, rx_s: float) -> None:
         if not state.flags & proto.StatusFlag.CONFIGURED:
@@ -712,7 +725,7 @@ class SerialBackend:
             self._send(proto.Hello(proto.PROTOCOL_VERSION, HOST_NAME, HOST_VERSION))
             self._last_sent = rx_s
             return
-        verdict = self._classify(state)
+        verdict = self._classify(state, rx_s)
         if verdict is None:
             self.counters["duplicate_states"] += 1
             return
@@ -745,6 +758,7 @@ class SerialBackend:
             velocities = self._filter.update(angles, elapsed_s if lost else None)
         self._last_seq = state.seq
         self._last_device_us = state.device_time_us
+        self._last_state_rx_s = rx_s
         if state.flags & proto.StatusFlag.WATCHDOG:
             counters["watchdog_states"] += 1
         stamp_s = self._clock.map(device_s, rx_s)

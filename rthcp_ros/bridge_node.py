@@ -379,10 +379,10 @@ class BridgeNode(Node):
     SERIAL_KEYS = ("phase", "connected", "firmware", "states", "pending", "seq_gaps",
                    "missed_ticks", "outage_missed_ticks", "seq_resets", "duplicate_states",
                    "outages", "stalls", "stall_recoveries", "reconnect_attempts", "reconnects",
-                   "device_restarts", "commands", "writes_dropped", "watchdog_states",
-                   "states_before_handshake", "unexpected_messages", "polled_reads",
-                   "outage_s_current", "outage_s_total", "outage_cause", "last_error",
-                   "last_fault")
+                   "device_restarts", "late_hellos", "commands", "writes_dropped",
+                   "watchdog_states", "states_before_handshake", "unexpected_messages",
+                   "polled_reads", "outage_s_current", "outage_s_total", "outage_cause",
+                   "last_error", "last_fault")
 
     def serial_values(self) -> dict:
         diag = self.backend.diagnostics()

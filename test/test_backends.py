@@ -153,6 +153,7 @@ class ScriptedPort:
         self._parser = proto.StreamParser()
         self._pending = list(states)
         self.commands: list[int] = []
+        self.configs = 0
 
     def fileno(self):
         return self._r
@@ -165,6 +166,7 @@ class ScriptedPort:
             if isinstance(msg, proto.Hello):
                 os.write(self._w, proto.encode(proto.Hello(1, "scripted", (0, 0, 1))))
             elif isinstance(msg, proto.Config):
+                self.configs += 1
                 os.write(self._w, proto.encode(msg))
                 self.send(self._pending)
             elif isinstance(msg, proto.Command):
@@ -317,3 +319,38 @@ def test_a_duplicated_state_is_delivered_once():
     with backend:
         assert [s.seq for s in _read_n(backend, 3)] == [0, 1, 2]
         assert backend.diagnostics()["duplicate_states"] == 1
+
+
+def test_a_late_hello_answer_while_streaming_is_not_a_restart():
+    """A host that resent Hello just before reopening the port can get the device's answer
+    to it after the new handshake. The device kept ticking: no new session, no handshake."""
+    port = ScriptedPort(_states(range(480, 485), t0_us=480 * 20_000))   # up for 9.6 s
+    backend, _ = _scripted_backend([port])
+    with backend:
+        _read_n(backend, 5)
+        port.send([proto.Hello(1, "scripted", (0, 0, 1))] +
+                  _states(range(485, 488), t0_us=485 * 20_000))
+        after = _read_n(backend, 3)
+        diag = backend.diagnostics()
+    assert [s.seq for s in after] == [485, 486, 487] and port.configs == 1
+    assert diag["late_hellos"] == 1 and diag["seq_resets"] == 0
+    assert diag["device_restarts"] == 0 and diag["missed_ticks"] == 0
+
+
+def test_a_device_that_restarted_and_passed_its_old_count_during_an_outage():
+    """Seq and device time both moved on across the outage, but the device's clock by 4 s
+    less than the host's: it restarted (up 4.1 s before, 6 s since). Its ticks count from 0
+    and its clock is mapped afresh."""
+    first = ScriptedPort(_states(range(200, 205), t0_us=200 * 20_000))
+    second = ScriptedPort(_states(range(300, 303), t0_us=300 * 20_000))
+    backend, _ = _scripted_backend([first, second])
+    with backend:
+        _read_n(backend, 5)
+        backend._last_state_rx_s -= 6.0             # the last State came 6 s ago
+        first.unplug()
+        after = _read_n(backend, 3)
+        diag = backend.diagnostics()
+    assert [s.seq for s in after] == [300, 301, 302]
+    assert np.all(after[0].velocities_rad_s == 0.0)
+    assert diag["seq_resets"] == 1 and diag["missed_ticks"] == 300
+    assert diag["outage_missed_ticks"] == 300
