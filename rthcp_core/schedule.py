@@ -33,7 +33,8 @@ CHECKPOINT_FORMAT = "rthcp-learner-1"
 class LearnerStats:
     """Counters the runner prints and the ROS learner publishes on /diagnostics."""
 
-    real_transitions: int = 0
+    real_transitions: int = 0             # in D_real now (stops growing at its capacity)
+    observed_transitions: int = 0         # ever observed: a recording-fed learner's step
     imagined_transitions: int = 0
     td3_updates: int = 0
     model_fits: int = 0
@@ -85,6 +86,22 @@ class Learner:
                 episode_id: int) -> None:
         self.real.add(state, action, reward, next_state, terminated, episode_id)
         self.stats.real_transitions = len(self.real)
+        self.stats.observed_transitions += 1
+
+    def learn_recorded(self, transitions, learn: bool) -> bool:
+        """Recorded transitions of one episode, in order (the ROS learner's path).
+
+        With ``learn`` the schedule runs as though they had just happened: TD3 after each,
+        refit and imagination after the episode. Without, they only refill D_real (splits a
+        resumed learner had already learned from). The step is the count of transitions
+        ever observed, not D_real's length, which stops at the buffer's capacity and would
+        stop the schedule with it. Returns whether the planning networks changed.
+        """
+        for t in transitions:
+            self.observe(t.state, t.action, t.reward, t.next_state, t.terminated, t.episode_id)
+            if learn:
+                self.after_step(self.stats.observed_transitions)
+        return learn and self.between_episodes(self.stats.observed_transitions)
 
     def exploration_std(self, step: int) -> float:
         return self.agent.exploration_std(step)
@@ -256,4 +273,7 @@ class Learner:
                 setattr(self.stats, name, type(getattr(self.stats, name))(value))
         self.stats.real_transitions = len(self.real)
         self.stats.imagined_transitions = len(self.imagined)
+        if with_replay:     # the data it was observed with is back (a recording-fed
+            # learner observes its recordings again instead)
+            self.stats.observed_transitions = int(meta["step"])
         return meta

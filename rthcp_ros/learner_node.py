@@ -187,15 +187,9 @@ class LearnerNode(Node):
         return newest_ns
 
     def _learn_episode(self, episode, update: bool) -> None:
-        learner = self.learner
-        for t in episode.transitions:
-            learner.observe(t.state, t.action, t.reward, t.next_state, t.terminated,
-                            t.episode_id)
-            if update:
-                learner.after_step(len(learner.real))
+        self.learner.learn_recorded(episode.transitions, learn=update)
         if not update:
             return
-        learner.between_episodes(len(learner.real))
         if episode.truncated:   # a partial return is no episode's return: not logged as one
             return
         self.episodes += 1
@@ -214,7 +208,8 @@ class LearnerNode(Node):
                 writer.writerow(EPISODE_FIELDS)
             writer.writerow([episode.episode, int(kind == "eval"), int(episode.terminated),
                              len(episode.transitions), f"{episode.episode_return:.3f}",
-                             len(self.learner.real), self.learner.stats.version,
+                             self.learner.stats.observed_transitions,
+                             self.learner.stats.version,
                              f"{time.monotonic() - self._t0:.1f}"])
 
     # ---------------------------------------------------------------- checkpoints
@@ -225,7 +220,7 @@ class LearnerNode(Node):
             return
         if not force and time.monotonic() - self._last_announce < self.params.announce_period_s:
             return
-        step = len(self.learner.real)
+        step = self.learner.stats.observed_transitions
         payload = self.learner.checkpoint_payload(step, self.episodes)
         payload.pop("replay", None)          # the bags are the replay buffer's source, and
         payload.pop("imagined", None)        # D_im is not resumed here: the planner loads less
@@ -246,6 +241,7 @@ class LearnerNode(Node):
     def values(self) -> dict:
         s = self.learner.stats
         return {"real_transitions": s.real_transitions,
+                "observed_transitions": s.observed_transitions,
                 "imagined_transitions": s.imagined_transitions, "td3_updates": s.td3_updates,
                 "model_fits": s.model_fits, "imagination_rounds": s.imagination_rounds,
                 "critic_loss": s.last_critic_loss, "actor_loss": s.last_actor_loss,

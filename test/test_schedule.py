@@ -232,3 +232,30 @@ def test_load_payload_without_replay_leaves_the_data_alone():
     payload["format"] = "something else"
     with pytest.raises(ValueError, match="checkpoint format 'something else'"):
         Learner(_config()).load_payload(payload)
+
+
+def test_a_recording_fed_learner_keeps_its_schedule_once_the_buffer_is_full():
+    """The ROS learner's step is every transition observed: D_real's length stops at its
+    capacity, and a schedule stepped by it stopped refitting there (and named every later
+    checkpoint alike)."""
+    from types import SimpleNamespace
+    learner = Learner(_config(learning_starts=100_000, model_fit_first=100,
+                              model_fit_every=300, imagination_updates=0), capacity=400)
+    rng = np.random.default_rng(0)
+
+    def episode(n):
+        return [SimpleNamespace(state=rng.normal(size=4) * 0.1, action=float(rng.uniform(-1, 1)),
+                                reward=0.5, next_state=rng.normal(size=4) * 0.1,
+                                terminated=False, episode_id=0) for _ in range(n)]
+
+    fits = []
+    for _ in range(12):                                  # 1,200 transitions into 400 rows
+        if learner.learn_recorded(episode(100), learn=True):
+            fits.append(learner.stats.observed_transitions)
+    assert len(learner.real) == 400 and learner.stats.observed_transitions == 1200
+    assert fits == [100, 400, 700, 1000]
+    assert learner.checkpoint_payload(learner.stats.observed_transitions, 12)["meta"]["step"] \
+        == 1200
+    # refilling only (a resumed learner's learned splits): observed, nothing learned
+    assert not learner.learn_recorded(episode(500), learn=False)
+    assert learner.stats.observed_transitions == 1700 and learner.stats.model_fits == 4
