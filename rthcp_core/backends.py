@@ -240,8 +240,9 @@ COUNTERS = ("states", "commands", "writes_dropped", "seq_gaps", "missed_ticks",
             "device_restarts", "late_hellos", "states_before_handshake",
             "unexpected_messages", "polled_reads")
 _RETRANSMIT_S = 0.1       # resend an unanswered Hello/Config this often during a handshake
-#: across an outage the device's clock and the host's must have moved on by the same time,
-#: within this (transport delays) plus drift, for the stream to go on (SerialBackend doc)
+#: across an outage, how far the device's clock may fall behind the host's (the State's
+#: own delay) for the stream to go on; half the device's uptime where that is more, plus
+#: the clock's drift allowance (SerialBackend doc)
 _SAME_SESSION_TOLERANCE_S = 0.5
 _LIVE: "weakref.WeakSet[SerialBackend]" = weakref.WeakSet()
 
@@ -269,10 +270,13 @@ class SerialBackend:
     outage the sequence jump from the last State before it to the first one after it. A
     device that restarted meanwhile numbers its ticks from 0 at boot, so its ``seq`` is the
     count of its ticks that were missed. A restart shows as States without CONFIGURED, as
-    sequence or device time going back, or, across an outage, as device time that moved
-    on by less than the host's clock did (a device up for longer since its restart than
-    before it). A Hello while streaming is no restart: the device only ever answers Hello,
-    so it is a late answer to one the host resent just before it reopened the port.
+    sequence or device time going back, or, across an outage, as device time that fell
+    behind the host's clock since the last State's stamp: a device up for longer since its
+    restart than before it lags by at least its old uptime, one that went on ticking only
+    by the new State's delay. The limit is 0.5 s, or half the old uptime where that is
+    more, so a long-running device forgives a host that was not scheduled for a while. A
+    Hello while streaming is no restart: the device only ever answers Hello, so it is a
+    late answer to one the host resent just before it reopened the port.
     """
 
     def __init__(self, config: SerialConfig | None = None, max_voltage_v: float = 4.0,
@@ -301,7 +305,7 @@ class SerialBackend:
         self._restarted = False               # ... of a device that restarted meanwhile
         self._last_seq: int | None = None     # kept across outages for missed_ticks
         self._last_device_us = 0
-        self._last_state_rx_s = 0.0
+        self._last_stamp_s = 0.0
         self._last_rx = 0.0
         self._state_due_s: float | None = None   # when the next State should arrive
         self._phase_deadline = 0.0
@@ -561,7 +565,10 @@ class SerialBackend:
                 self._last_sent = now
             wait_s = min(wait_s, _RETRANSMIT_S, max(0.0, self._phase_deadline - now))
         port = self._port     # write() in another thread may drop it on an I/O error
-        if port is None:
+        if port is None:      # ... and a phase change here may have overwritten its outage
+            with self._io_lock:
+                if self._port is None and self.phase != "disconnected":
+                    self._outage_locked("the port was closed meanwhile", now)
             return
         polling = False
         if self.phase in ("streaming", "stalled"):
@@ -626,6 +633,8 @@ class SerialBackend:
     def _stall(self, now: float) -> None:
         """Silence with nothing pending: an outage, but the port stays open (class doc)."""
         with self._io_lock:
+            if self.phase != "streaming":    # write() in another thread saw an I/O error
+                return
             self.counters["stalls"] += 1
             self.last_error = f"no valid frame for {self.config.stall_timeout_s} s (device stalled)"
             if self._outage_started is None:
@@ -709,10 +718,10 @@ class SerialBackend:
         forward = not self._restarted and 0 < gap <= 0x7FFFFFFF and \
             state.device_time_us > self._last_device_us
         if forward and self._fresh:
-            device_s = (state.device_time_us - self._last_device_us) * 1e-6
-            host_s = rx_s - self._last_state_rx_s
-            forward = abs(host_s - device_s) <= \
-                _SAME_SESSION_TOLERANCE_S + self._clock.drift * abs(host_s)
+            host_s = rx_s - self._last_stamp_s
+            lag_s = host_s - (state.device_time_us - self._last_device_us) * 1e-6
+            forward = lag_s <= max(_SAME_SESSION_TOLERANCE_S, 0.5e-6 * self._last_device_us) \
+                + self._clock.drift * host_s
         return (gap - 1, False) if forward else (state.seq, True)
 
     def _on_state(self, state: proto.State, rx_s: float) -> None:
@@ -758,10 +767,9 @@ class SerialBackend:
             velocities = self._filter.update(angles, elapsed_s if lost else None)
         self._last_seq = state.seq
         self._last_device_us = state.device_time_us
-        self._last_state_rx_s = rx_s
         if state.flags & proto.StatusFlag.WATCHDOG:
             counters["watchdog_states"] += 1
-        stamp_s = self._clock.map(device_s, rx_s)
+        stamp_s = self._last_stamp_s = self._clock.map(device_s, rx_s)
         # the least-delayed arrival one device period on (the clock tracks the fastest path)
         self._state_due_s = stamp_s + self.config.period_s
         self._queue.append(Sample(state.seq, device_s, rx_s, stamp_s, angles, velocities,

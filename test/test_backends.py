@@ -3,6 +3,7 @@
 The serial backend against the firmware emulator over a pty is in test_emulator.py.
 """
 import math
+import threading
 import os
 import time
 
@@ -346,7 +347,7 @@ def test_a_device_that_restarted_and_passed_its_old_count_during_an_outage():
     backend, _ = _scripted_backend([first, second])
     with backend:
         _read_n(backend, 5)
-        backend._last_state_rx_s -= 6.0             # the last State came 6 s ago
+        backend._last_stamp_s -= 6.0                # the last State came 6 s ago
         first.unplug()
         after = _read_n(backend, 3)
         diag = backend.diagnostics()
@@ -354,3 +355,78 @@ def test_a_device_that_restarted_and_passed_its_old_count_during_an_outage():
     assert np.all(after[0].velocities_rad_s == 0.0)
     assert diag["seq_resets"] == 1 and diag["missed_ticks"] == 300
     assert diag["outage_missed_ticks"] == 300
+
+
+def _device_up_for_an_hour(n):
+    seq0 = 180_000
+    return seq0 + n, ScriptedPort(_states(range(seq0, seq0 + n), t0_us=seq0 * 20_000))
+
+
+def test_a_state_read_late_before_a_stall_does_not_make_a_restart():
+    """The last State before the silence was read 0.7 s late (the host was busy): the
+    device's clock then moves on further than the host's read times did. Same device."""
+    seq, port = _device_up_for_an_hour(5)
+    backend, _ = _scripted_backend([port])
+    with backend:
+        _read_n(backend, 5)
+        t_sent = time.monotonic()
+        port.send(_states([seq], t0_us=seq * 20_000))
+        time.sleep(0.7)
+        assert backend.read(0.05).seq == seq
+        assert backend.read(0.6) is None and backend.phase == "stalled"
+        resumed = seq + round((time.monotonic() - t_sent) / 0.02)
+        port.send(_states([resumed], t0_us=resumed * 20_000))
+        assert backend.read(0.5).seq == resumed
+        diag = backend.diagnostics()
+    assert diag["stall_recoveries"] == 1 and diag["seq_resets"] == 0
+    assert diag["missed_ticks"] == diag["outage_missed_ticks"] == resumed - seq - 1
+
+
+def test_the_first_state_after_a_stall_read_late_does_not_make_a_restart():
+    last, port = _device_up_for_an_hour(5)
+    backend, _ = _scripted_backend([port])
+    with backend:
+        _read_n(backend, 5)
+        t_last = time.monotonic()
+        assert backend.read(0.6) is None and backend.phase == "stalled"
+        seq = last - 1 + round((time.monotonic() - t_last) / 0.02)
+        port.send(_states([seq], t0_us=seq * 20_000))
+        time.sleep(0.6)                                   # the host was busy meanwhile
+        assert backend.read(0.5).seq == seq
+        diag = backend.diagnostics()
+    assert diag["seq_resets"] == 0 and diag["missed_ticks"] == seq - last
+
+
+class _BlockingPort(ScriptedPort):
+    """Stops taking bytes on request: a write blocks, then fails."""
+    block = False
+
+    def write(self, data):
+        if self.block:
+            time.sleep(0.3)
+            raise OSError(110, "write blocked (device not taking bytes)")
+        return super().write(data)
+
+
+def test_an_outage_seen_by_a_write_during_a_stall_still_reconnects():
+    """write() in another thread (the bridge's command callback) fails while read() judges
+    the same silence a stall: the stall used to overwrite the write's outage, leaving the
+    backend 'stalled' with no port, never reconnecting."""
+    port = _BlockingPort(_states(range(3)))
+    spare = ScriptedPort(_states([500], t0_us=500 * 20_000))
+    backend, opened = _scripted_backend([port, spare], stall_timeout_s=0.5,
+                                        stall_reopen_s=1.0)
+    with backend:
+        _read_n(backend, 3)
+        port.block = True
+        writer = threading.Timer(0.35, backend.write, args=(1.0,))   # lands in the silence
+        writer.start()
+        got, deadline = [], time.monotonic() + 4.0
+        while 500 not in got and time.monotonic() < deadline:
+            sample = backend.read(0.1)
+            if sample is not None:
+                got.append(sample.seq)
+        writer.join()
+        diag = backend.diagnostics()
+    assert got == [500] and len(opened) == 2, diag
+    assert diag["reconnects"] == 1
