@@ -21,7 +21,7 @@ import yaml
 
 from rthcp_core.calibrate import calibrated_delay
 from rthcp_core.checkpoint import latest_checkpoint, load_checkpoint, save_checkpoint
-from rthcp_core.config import RunConfig, from_dict, to_dict
+from rthcp_core.config import ConfigError, RunConfig, from_dict, to_dict
 from rthcp_core.controllers import RTHCPController, TD3Controller
 from rthcp_core.metrics import episode_metrics, report_json, summarise
 from rthcp_core.planner import HybridPlanner
@@ -145,6 +145,7 @@ def train(config: RunConfig, output_dir: str | Path, progress: bool = True,
     agent_random: dict | None = None
     if ckpt is not None:
         payload = load_checkpoint(ckpt)
+        _require_same_run(payload, config, ckpt)
         meta = learner.load_payload(payload)
         agent_random = payload.get("agent_random")          # older checkpoints: none
         step, episode = meta["step"], meta["episode"]
@@ -162,8 +163,10 @@ def train(config: RunConfig, output_dir: str | Path, progress: bool = True,
     sched = config.schedule
     env = make_env(config)
     runner = make_runner(config, agent, env, config.seed + 10)
-    next_eval = (rows[-1]["step"] + sched.eval_every) if rows else 0
-    next_ckpt = (step // sched.checkpoint_every + 1) * sched.checkpoint_every
+    # evaluations and checkpoints at multiples of their period: episodes end where they
+    # end, and counting from the actual step would push every later one back
+    next_eval = _next_multiple(rows[-1]["step"], sched.eval_every) if rows else 0
+    next_ckpt = _next_multiple(step, sched.checkpoint_every)
     t0 = time.perf_counter() - elapsed_wall_s
     cpu0 = time.process_time() - elapsed_cpu_s
     train_return = math.nan
@@ -182,17 +185,19 @@ def train(config: RunConfig, output_dir: str | Path, progress: bool = True,
 
     while True:
         step = counter["step"]
-        if step >= next_eval:
+        finished = step >= sched.total_steps
+        # the last row always evaluates the final policy (summary's final_eval_return)
+        if step >= next_eval or (finished and rows and rows[-1]["step"] != step):
             results = evaluate_episodes(config, agent, sched.eval_episodes,
                                         seed=10_000 + 97 * len(rows))
             rows.append(_row(step, episode, time.perf_counter() - t0, results, train_return,
                              agent.delay_steps))
             _write_rows(out / "eval.csv", rows)
-            next_eval = step + sched.eval_every
+            next_eval = _next_multiple(step, sched.eval_every)
             if bar is not None:
                 bar.set_postfix(eval=f"{rows[-1]['eval_return_mean']:.0f}",
                                 last=f"{train_return:.0f}")
-        done = step >= sched.total_steps or (
+        done = finished or (
             bool(rows) and 0 < sched.stop_return <= rows[-1]["eval_return_mean"])
         if step >= next_ckpt or done:
             payload = learner.checkpoint_payload(step, episode)
@@ -204,7 +209,7 @@ def train(config: RunConfig, output_dir: str | Path, progress: bool = True,
                                    cpu_s=time.process_time() - cpu0)
             payload["agent_random"] = agent.random_state()
             save_checkpoint(out / "checkpoints" / f"checkpoint_{step:08d}.pt", payload)
-            next_ckpt = step + sched.checkpoint_every
+            next_ckpt = _next_multiple(step, sched.checkpoint_every)
         if done:
             break
         result = runner.run_episode(explore=True, seed=config.seed * 100_003 + episode,
@@ -233,6 +238,46 @@ def train(config: RunConfig, output_dir: str | Path, progress: bool = True,
                "learner": dict(vars(learner.stats))}
     (out / "summary.json").write_text(report_json(summary))
     return summary
+
+
+def _next_multiple(step: int, every: int) -> int:
+    return (step // every + 1) * every
+
+
+#: what may differ between a run and its resumption: how long it goes on, how often it
+#: reports, how many threads it uses; anything else would be another experiment
+_RESUME_MAY_CHANGE = {"torch_threads", "schedule.total_steps", "schedule.eval_every",
+                      "schedule.eval_episodes", "schedule.final_eval_episodes",
+                      "schedule.checkpoint_every", "schedule.stop_return"}
+
+
+def _flat(tree: dict, prefix: str = "") -> dict:
+    flat = {}
+    for key, value in tree.items():
+        if isinstance(value, dict):
+            flat.update(_flat(value, f"{prefix}{key}."))
+        else:
+            flat[f"{prefix}{key}"] = value
+    return flat
+
+
+def _require_same_run(payload: dict, config: RunConfig, ckpt: Path) -> None:
+    """Refuse to resume a checkpoint into another experiment (config, algorithm, seed)."""
+    saved = _flat(payload.get("config") or {})
+    wanted = _flat(to_dict(config))
+    if config.delay_steps == 0:     # calibrate: the run goes on with the d it trained with
+        saved.pop("delay_steps", None)
+        wanted.pop("delay_steps", None)
+    # keys only one side has are fields older or newer code did not know: not compared
+    differ = sorted(key for key in saved.keys() & wanted.keys()
+                    if key not in _RESUME_MAY_CHANGE and saved[key] != wanted[key])
+    if differ:
+        shown = "; ".join(f"{key} = {saved[key]!r} there, {wanted[key]!r} now"
+                          for key in differ[:4])
+        more = f" (and {len(differ) - 4} more)" if len(differ) > 4 else ""
+        raise ConfigError(f"{ckpt} belongs to another run: {shown}{more}. Resume with the "
+                          "configuration it was trained with, or start afresh with --fresh "
+                          "(the old run is kept in <output>/previous)")
 
 
 RUN_FILES = ("checkpoints", "eval.csv", "summary.json", "config.yaml", "learning_curve.png")

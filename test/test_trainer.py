@@ -250,3 +250,34 @@ def test_a_resumed_run_repeats_the_uninterrupted_run_bit_for_bit(config, tmp_pat
                 assert (tensor == b[part][name]).all(), f"{part}.{name} differs"
     for name in ("state", "action", "next_state"):
         np.testing.assert_array_equal(a["imagined"][name], b["imagined"][name])
+
+
+def test_evaluations_stay_at_multiples_of_eval_every_and_the_last_is_the_final_policy(
+        tmp_path):
+    """Episodes end where they end (here often early, at a tight rotor limit): each
+    evaluation is at the first episode boundary past its multiple of eval_every, not
+    eval_every after the previous one, and the run's last row evaluates its final policy."""
+    config = dataclasses.replace(
+        TINY, task=dataclasses.replace(TINY.task, rotor_limit_cos=0.995),
+        schedule=dataclasses.replace(TINY.schedule, total_steps=330, eval_every=60))
+    summary = train(config, tmp_path, progress=False)
+    steps = _eval_steps(tmp_path)
+    periodic = steps[:-1] if steps[-1] % 60 else steps
+    assert [s // 60 for s in periodic] == list(range(len(periodic)))
+    assert all(s - 60 * k < config.task.episode_steps for k, s in enumerate(periodic))
+    assert steps[-1] == summary["steps"] >= 330
+    assert any(s % 60 for s in steps[1:])         # boundaries did fall off the multiples
+
+
+def test_resuming_into_another_experiment_is_refused(tmp_path):
+    from rthcp_core.config import ConfigError
+    train(TINY, tmp_path, progress=False)
+    other = dataclasses.replace(TINY, seed=7, td3=dataclasses.replace(TINY.td3, tau=0.01))
+    with pytest.raises(ConfigError, match=r"another run: seed = 0 there, 7 now; td3.tau"):
+        train(other, tmp_path, progress=False)
+    assert cli.main(["train", "--algorithm", "rthcp", "--steps", "400", "--delay", "1",
+                     "--output", str(tmp_path), "--quiet"]) == 2
+    # going on for longer, reporting more often: the same experiment
+    longer = dataclasses.replace(TINY, schedule=dataclasses.replace(
+        TINY.schedule, total_steps=400, eval_every=50, checkpoint_every=100))
+    assert train(longer, tmp_path, progress=False)["steps"] >= 400
