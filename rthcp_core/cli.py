@@ -63,6 +63,10 @@ def cmd_calibrate(args) -> int:
     from rthcp_core.calibrate import format_table, measure_inference_time
     from rthcp_core.trainer import build_agent
     config = dataclasses.replace(_run_config(args), delay_steps=1)
+    if config.algorithm != "rthcp":
+        raise ConfigError(f"RunConfig.algorithm = {config.algorithm!r}: calibrate times the "
+                          "RT-HCP planner; the TD3 baseline has none (one actor call per "
+                          "tick, d = 1)")
     planner = build_agent(config).planner
     rows = []
     for horizon in args.horizons:   # one at a time: a first compile takes minutes, say so
@@ -100,6 +104,17 @@ def cmd_emulator(args) -> int:
     return run_emulator(args) or 0
 
 
+def _count(text: str) -> int:
+    """An argparse type: an integer of at least 1 (episodes, plans, horizons)."""
+    try:
+        value = int(text)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"{text!r} is not an integer") from None
+    if value < 1:
+        raise argparse.ArgumentTypeError(f"{value}: must be at least 1")
+    return value
+
+
 def _common(p: argparse.ArgumentParser) -> None:
     p.add_argument("--config", help="YAML RunConfig (config/train.yaml); flags override it")
     p.add_argument("--seed", type=int, help="RunConfig.seed (default: the config's, 0)")
@@ -128,7 +143,7 @@ def build_parser() -> argparse.ArgumentParser:
     p = sub.add_parser("evaluate", help="evaluate a checkpoint (Table II, Fig. 5)")
     p.add_argument("checkpoint",
                    help="a checkpoint file, e.g. <run>/checkpoints/checkpoint_<step>.pt")
-    p.add_argument("--episodes", type=int, default=10,
+    p.add_argument("--episodes", type=_count, default=10,
                    help="evaluation episodes, without exploration noise (default 10)")
     p.add_argument("--output", help="output directory (default <run>/evaluation)")
     p.set_defaults(func=cmd_evaluate)
@@ -139,16 +154,16 @@ def build_parser() -> argparse.ArgumentParser:
                        "horizon first (minutes the first time, cached after); "
                        "the table is printed at the end.")
     _common(p)
-    p.add_argument("--horizons", type=int, nargs="+", default=[1, 3, 5, 10, 15],
+    p.add_argument("--horizons", type=_count, nargs="+", default=[1, 3, 5, 10, 15],
                    help="planning horizons H^p to time (default 1 3 5 10 15)")
-    p.add_argument("--n", type=int, default=200, help="plans timed per horizon")
+    p.add_argument("--n", type=_count, default=200, help="plans timed per horizon")
     p.set_defaults(func=cmd_calibrate)
 
     p = sub.add_parser("bench", help="benchmarks")
     bench = p.add_subparsers(dest="bench", required=True)
     b = bench.add_parser("plan", help="planner latency vs the bare network floor (JSON)")
     _common(b)
-    b.add_argument("--n", type=int, default=300, help="plans timed (default 300)")
+    b.add_argument("--n", type=_count, default=300, help="plans timed (default 300)")
     b.add_argument("--dtype", choices=["float32", "bfloat16"],
                    help="planner.dtype (default: the config's, float32)")
     b.set_defaults(func=cmd_bench_plan)

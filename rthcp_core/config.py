@@ -81,6 +81,8 @@ class TaskConfig:
         _non_negative(self, "reset_noise")
         _require(-1.0 < self.rotor_limit_cos < 1.0, "TaskConfig.rotor_limit_cos",
                  self.rotor_limit_cos, "must lie in (-1, 1)")
+        _require(math.isfinite(self.success_return), "TaskConfig.success_return",
+                 self.success_return, "must be a finite return (the paper's: 300)")
 
 
 @dataclass
@@ -359,6 +361,9 @@ class RunConfig:
             _require(self.delay_steps <= self.planner.horizon, "RunConfig.delay_steps",
                      self.delay_steps, f"must be <= planner.horizon ({self.planner.horizon}): "
                      "a plan of H^p actions cannot feed d > H^p ticks")
+        _require(self.planner.gamma == self.td3.gamma, "PlannerConfig.gamma",
+                 self.planner.gamma, f"must equal td3.gamma ({self.td3.gamma}): the planner's "
+                 "gamma^H min(Q1, Q2) bootstrap completes the sum the critics learned")
 
 
 # --------------------------------------------------------------------------- loading
@@ -415,13 +420,27 @@ def to_dict(config: Any) -> dict[str, Any]:
     return dataclasses.asdict(config)
 
 
+class _StrictLoader(yaml.SafeLoader):
+    """safe_load, but a key given twice is an error: YAML would keep the last silently."""
+
+    def construct_mapping(self, node, deep=False):
+        seen = set()
+        for key_node, _ in node.value:
+            key = self.construct_object(key_node, deep=deep)
+            if key in seen:
+                raise yaml.constructor.ConstructorError(
+                    None, None, f"key {key!r} given twice", key_node.start_mark)
+            seen.add(key)
+        return super().construct_mapping(node, deep=deep)
+
+
 def load_config(path: str | Path | None = None, cls: type = RunConfig) -> Any:
     """Load a YAML file into ``cls`` (defaults for absent keys); None gives the defaults."""
     if path is None:
         return cls()
     path = Path(path)
     try:
-        data = yaml.safe_load(path.read_text()) or {}
+        data = yaml.load(path.read_text(), Loader=_StrictLoader) or {}
     except FileNotFoundError:
         raise ConfigError(f"config file {str(path)!r}: not found") from None
     except yaml.YAMLError as exc:

@@ -47,3 +47,20 @@ def test_calibrate_reports_each_horizon_as_it_goes(monkeypatch, capsys):
     assert timed == [1, 5]
     assert err.count("compiling the planner") == 2 and "H^p = 5: T_i p99 11.0 ms" in err
     assert out.count("\n") >= 3                       # the table: header and one row each
+
+
+def test_calibrate_refuses_the_td3_baseline(tmp_path, capsys):
+    config = tmp_path / "td3.yaml"
+    config.write_text("algorithm: td3\n")
+    assert cli.main(["calibrate", "--config", str(config), "--n", "2"]) == 2
+    assert "RunConfig.algorithm = 'td3': calibrate times the RT-HCP planner" \
+        in capsys.readouterr().err
+
+
+def test_counts_below_one_are_refused_by_the_parser(capsys):
+    import pytest
+    for argv in (["evaluate", "x.pt", "--episodes", "0"], ["bench", "plan", "--n", "-3"],
+                 ["calibrate", "--horizons", "5", "0"]):
+        with pytest.raises(SystemExit):
+            cli.main(argv)
+        assert "must be at least 1" in capsys.readouterr().err

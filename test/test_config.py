@@ -26,6 +26,11 @@ CONFIG_DIR = Path(__file__).resolve().parents[1] / "config"
     ({"twin": {"param_errors": {"mass": 1.1}}}, "TwinConfig.param_errors = 'mass'"),
     ({"td3": {"gamma": 1.5}}, "TD3Config.gamma = 1.5"),
     ({"model": {"kind": "ensemble"}}, "ModelConfig.kind = 'ensemble'"),
+    # "steps to threshold" would silently never be reached
+    ({"task": {"success_return": float("nan")}}, "TaskConfig.success_return = nan"),
+    ({"task": {"success_return": float("-inf")}}, "TaskConfig.success_return = -inf"),
+    # the planner's bootstrap must complete the sum the critics were trained on
+    ({"td3": {"gamma": 0.5}}, "PlannerConfig.gamma = 0.99: must equal td3.gamma (0.5)"),
 ])
 def test_invalid_values_are_refused_naming_field_and_value(data, message):
     with pytest.raises(ConfigError) as info:
@@ -48,6 +53,13 @@ def test_missing_and_malformed_files_are_named(tmp_path):
     bad.write_text("planner: [unclosed")
     with pytest.raises(ConfigError, match="not valid YAML"):
         load_config(bad)
+
+
+def test_a_key_given_twice_is_refused_not_last_one_wins(tmp_path):
+    doubled = tmp_path / "doubled.yaml"
+    doubled.write_text("planner:\n  elites: 10\n  horizon: 5\n  elites: 12\n")
+    with pytest.raises(ConfigError, match="key 'elites' given twice"):
+        load_config(doubled)
 
 
 def test_shipped_training_config_lists_every_default():
