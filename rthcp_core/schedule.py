@@ -201,14 +201,16 @@ class Learner:
     def imagine_and_refine(self) -> None:
         t0 = time.perf_counter()
         added = self.imagine()
-        if len(self.imagined) >= self.config.td3.batch_size:
-            for _ in range(self.config.schedule.imagination_updates):
-                self._td3_update(self.imagined)
+        updates = (self.config.schedule.imagination_updates
+                   if len(self.imagined) >= self.config.td3.batch_size else 0)
+        for _ in range(updates):
+            self._td3_update(self.imagined)
         self.stats.imagination_rounds += 1
         self.stats.update_seconds += time.perf_counter() - t0
-        log.info("imagination round %d: +%d transitions, %d updates (%.1f s)",
-                 self.stats.imagination_rounds, added,
-                 self.config.schedule.imagination_updates, time.perf_counter() - t0)
+        log.info("imagination round %d: +%d transitions, %d updates%s (%.1f s)",
+                 self.stats.imagination_rounds, added, updates,
+                 "" if updates else f" (D_im holds fewer than a batch, "
+                 f"{self.config.td3.batch_size})", time.perf_counter() - t0)
 
     # ------------------------------------------------------------------ checkpoints
     def checkpoint_payload(self, step: int, episode: int) -> dict:
