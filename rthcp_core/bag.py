@@ -660,8 +660,11 @@ def read_metadata(directory: os.PathLike | str) -> dict | None:
 
 
 def _being_written(path: Path) -> bool:
-    """Whether a live BagWriter holds the split's lock. False also where nothing can tell
-    (no flock here, or a writer that takes none, like ``ros2 bag record``)."""
+    """Whether a live writer has the split: a BagWriter holds its lock, and a writer that
+    takes none (``ros2 bag record``, which keeps a chunk in memory until it is full, so its
+    open split can sit untouched on disk for minutes) still has the file open. False where
+    neither can be seen (no flock here; a writer in another user's or container's
+    processes)."""
     try:
         with open(path, "rb") as stream:
             try:
@@ -669,10 +672,33 @@ def _being_written(path: Path) -> bool:
             except BlockingIOError:
                 return True
             except OSError:
-                return False
-            fcntl.flock(stream.fileno(), fcntl.LOCK_UN)
+                pass
+            else:
+                fcntl.flock(stream.fileno(), fcntl.LOCK_UN)
     except OSError:
         return False
+    return _open_in_a_process(path)
+
+
+def _open_in_a_process(path: Path) -> bool:
+    """Whether a process we can see (Linux /proc) has ``path`` open."""
+    try:
+        target = os.stat(path)
+        pids = [entry.name for entry in os.scandir("/proc") if entry.name.isdigit()]
+    except OSError:
+        return False
+    for pid in pids:
+        try:
+            fds = list(os.scandir(f"/proc/{pid}/fd"))
+        except OSError:                  # gone meanwhile, or not ours to look at
+            continue
+        for fd in fds:
+            try:
+                opened = os.stat(fd.path)
+            except OSError:
+                continue
+            if opened.st_ino == target.st_ino and opened.st_dev == target.st_dev:
+                return True
     return False
 
 
@@ -688,8 +714,8 @@ def list_splits(directory: os.PathLike | str,
 
     A split is finished when metadata.yaml lists it or a newer split exists (how a running
     ``ros2 bag record`` looks). With ``stale_after_s``, the newest unlisted split also counts,
-    flagged stale, once unmodified that long and not locked by a live BagWriter (its writer
-    died), so the learner reads what a crash left: it ends early, read it with
+    flagged stale, once unmodified that long and no live writer has it (``_being_written``:
+    its writer died), so the learner reads what a crash left: it ends early, read it with
     ``read_split_safely(..., keep_partial=True)``.
     """
     directory = Path(directory)

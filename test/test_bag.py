@@ -410,3 +410,23 @@ def test_an_open_split_in_this_process_is_not_stale_either(tmp_path):
     assert list_splits(tmp_path / "own", stale_after_s=0.0) == []
     writer.close()
     assert list_splits(tmp_path / "own", stale_after_s=0.0) == [(path, False)]   # listed
+
+
+def test_an_open_split_of_a_writer_that_takes_no_lock_is_not_stale(tmp_path):
+    """``ros2 bag record`` takes no lock and keeps a chunk in memory until it is full: its
+    open split can sit untouched for minutes. While some process has it open it is not a
+    crashed recorder's; once closed (and still unlisted) it is."""
+    directory = tmp_path / "foreign"
+    directory.mkdir()
+    path = directory / "foreign_0.mcap"
+    stream = open(path, "wb")
+    try:
+        stream.write(b"\x89MCAP0\r\n")
+        stream.flush()
+        old = time.time() - 3600
+        os.utime(path, (old, old))
+        assert list_splits(directory, stale_after_s=1.0) == []
+    finally:
+        stream.close()
+    os.utime(path, (old, old))
+    assert list_splits(directory, stale_after_s=1.0) == [(path, True)]
