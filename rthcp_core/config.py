@@ -223,7 +223,7 @@ class PlannerConfig:
 class ScheduleConfig:
     """RT-HCP learning schedule (paper Sec. IV-B), tuned for a 20k-step budget."""
 
-    total_steps: int = 20000
+    total_steps: int = 20000             # headless: run length; ROS learner: sizes D_real only
     learning_starts: int = 1000          # TD3 updates begin once this many transitions exist
     updates_per_step: int = 1            # TD3 updates on real data per environment step
     model_fit_every: int = 1000          # N: refit the model every N steps
@@ -232,11 +232,11 @@ class ScheduleConfig:
     imagination_rollouts: int = 256      # start states drawn from real data
     imagination_horizon: int = 10
     imagination_updates: int = 500       # TD3 updates on imagined data per refinement
-    eval_every: int = 2500
-    eval_episodes: int = 5
-    final_eval_episodes: int = 10
-    checkpoint_every: int = 5000
-    stop_return: float = 0.0             # end early once an evaluation reaches it (0 = never)
+    eval_every: int = 2500               # headless only (ROS: ignored): evaluate every N steps
+    eval_episodes: int = 5               # headless only (ROS: ignored): episodes per evaluation
+    final_eval_episodes: int = 10        # headless only (ROS: ignored): last evaluation's episodes
+    checkpoint_every: int = 5000         # headless only (ROS: ignored): checkpoint every N steps
+    stop_return: float = 0.0  # headless only (ROS: ignored): stop at this eval return (0 = never)
 
     def __post_init__(self) -> None:
         _positive(self, "total_steps", "updates_per_step", "model_fit_every", "eval_every",

@@ -416,17 +416,30 @@ class EpisodeData:
     transitions: list
     episode_return: float
     missing_ticks: int           # ticks expected from the records but not in the bag
-    truncated: bool = False      # no end record: cut short by a recorder crash (close_open)
+    truncated: bool = False      # no end record: cut short (recorder crash, bridge restart)
+
+    @property
+    def complete(self) -> bool:
+        """Whether ``episode_return`` is the whole episode's: it has its end record and every
+        tick in between. Others (a recorder started or stopped mid-episode) are learned from,
+        but their partial return is no point of a learning curve."""
+        return not self.truncated and self.missing_ticks == 0
 
 
 class TransitionBuilder:
     """Joint states + episode records (any arrival order) -> transitions of whole episodes.
 
-    An episode is emitted once its end record is known and either every tick from its start
-    to its end stamp is present or a later state shows no more will come. Transitions join
-    consecutive ticks only (a stamp gap over 1.5 dt breaks the chain), take the action from
-    the next state's effort (the voltage really applied in between), and are never made
-    across an episode boundary; states outside every episode (homing) are dropped.
+    An episode is the start record (episode number, stamp) and the end record of the same
+    number between that stamp and the next start's. It is emitted once its end record is
+    known and either every tick from its start to its end stamp is present or a later state
+    shows no more will come. One whose end never comes (a bridge stopped without it, then
+    restarted, numbering from 0 again) is closed, truncated, by the next start record once a
+    state at or after that start shows it is over, so no episode ever spans two bridge runs.
+    Transitions join consecutive ticks only (a stamp gap over 1.5 dt breaks the chain), take
+    the action from the next state's effort (the voltage really applied in between), and are
+    never made across an episode boundary; states outside every episode (homing) are
+    dropped. An episode without a single transition (a recorder started late gets the
+    latched records of episodes whose states it never saw) is not emitted.
     """
 
     KEEP_UNCLAIMED_NS = NS_PER_S    # states outside every known episode, kept this long
@@ -435,12 +448,14 @@ class TransitionBuilder:
         self.task = task
         self.max_gap_ns = int(1.5 * task.period_s * NS_PER_S)
         self._samples: dict[int, JointSample] = {}
-        self._starts: dict[int, Any] = {}
-        self._ends: dict[int, Any] = {}
-        self._done: set[tuple[int, int]] = set()     # (episode, start stamp) emitted
+        self._starts: dict[tuple[int, int], Any] = {}   # (episode, start stamp) -> record
+        self._caps: dict[tuple[int, int], int] = {}     # ... -> stamp of the next start
+        self._ends: dict[tuple[int, int], Any] = {}     # (episode, end stamp) -> record
+        self._done: set[tuple[int, int]] = set()        # (episode, start stamp) emitted
         self._newest_ns = 0
         self._next_id = 0
         self.dropped_samples = 0
+        self.empty_episodes = 0      # finished with no transition (no states recorded)
 
     def add_sample(self, sample: JointSample) -> None:
         self._samples[sample.stamp_ns] = sample
@@ -448,25 +463,51 @@ class TransitionBuilder:
 
     def add_event(self, event: Any) -> None:
         """An ``rthcp_core.bag.EpisodeEvent`` (duplicates, e.g. latched re-deliveries, ignored)."""
-        book = self._starts if event.event == "start" else self._ends
-        book.setdefault(event.episode, event)
+        key = (event.episode, event.stamp_ns)
+        if event.event != "start":
+            self._ends.setdefault(key, event)
+            return
+        if key in self._done or key in self._starts:
+            return
+        # the start bounds every episode begun before it, and is bounded by any begun after
+        for other, start in self._starts.items():
+            if start.stamp_ns < event.stamp_ns:
+                self._caps[other] = min(self._caps.get(other, event.stamp_ns), event.stamp_ns)
+            elif start.stamp_ns > event.stamp_ns:
+                self._caps[key] = min(self._caps.get(key, start.stamp_ns), start.stamp_ns)
+        self._starts[key] = event
+
+    def open_episodes(self) -> list[tuple[int, int]]:
+        """(episode, start stamp) of the episodes started and not emitted yet."""
+        return sorted((k for k in self._starts if k not in self._done), key=lambda k: k[1])
+
+    def _end_of(self, key: tuple[int, int]) -> Any:
+        """The end record of the episode started at ``key``, or None while none is known."""
+        start, cap = self._starts[key], self._caps.get(key)
+        for (number, stamp), end in self._ends.items():
+            if number == start.episode and start.stamp_ns <= stamp and (cap is None
+                                                                         or stamp < cap):
+                return end
+        return None
 
     def pop_finished(self, final: bool = False) -> list[EpisodeData]:
         """Episodes complete now; ``final`` (no more data will come) also emits partial ones."""
         out: list[EpisodeData] = []
-        for number in sorted(self._ends):
-            start, end = self._starts.get(number), self._ends[number]
-            if start is None or start.stamp_ns > end.stamp_ns:
-                continue
-            key = (number, start.stamp_ns)
-            if key in self._done:
+        for key in self.open_episodes():
+            start, end = self._starts[key], self._end_of(key)
+            if end is None:           # superseded by a later start: over once a state says so
+                cap = self._caps.get(key)
+                if cap is None or not (self._newest_ns >= cap or final):
+                    continue
+                stamps = sorted(s for s in self._samples if start.stamp_ns <= s < cap)
+                self._emit(out, key, start, None, stamps, len(stamps))
                 continue
             stamps = sorted(s for s in self._samples if start.stamp_ns <= s <= end.stamp_ns)
             expected = end.tick - start.tick + 1
             if not (len(stamps) >= expected or self._newest_ns > end.stamp_ns or final):
                 continue
-            self._done.add(key)
-            out.append(self._episode(start, end, stamps, expected))
+            del self._ends[(end.episode, end.stamp_ns)]
+            self._emit(out, key, start, end, stamps, expected)
         self._forget_old()
         return out
 
@@ -475,19 +516,25 @@ class TransitionBuilder:
         recorder died at ``until_ns``): emitted truncated (not terminated) with their states
         up to ``until_ns``, so they neither pin later states in memory nor are lost."""
         out: list[EpisodeData] = []
-        start_stamps = sorted(ev.stamp_ns for ev in self._starts.values())
-        for number in sorted(self._starts):
-            start = self._starts[number]
-            key = (number, start.stamp_ns)
-            if key in self._done or number in self._ends or start.stamp_ns > until_ns:
+        for key in self.open_episodes():
+            start = self._starts[key]
+            if start.stamp_ns > until_ns or self._end_of(key) is not None:
                 continue
             # never into the next episode, whose start record did come
-            cap = min([s for s in start_stamps if s > start.stamp_ns] + [until_ns + 1])
+            cap = min(self._caps.get(key, until_ns + 1), until_ns + 1)
             stamps = sorted(s for s in self._samples if start.stamp_ns <= s < cap)
-            self._done.add(key)
-            out.append(self._episode(start, None, stamps, len(stamps)))
+            self._emit(out, key, start, None, stamps, len(stamps))
         self._forget_old()
         return out
+
+    def _emit(self, out: list, key: tuple[int, int], start, end, stamps: list[int],
+              expected: int) -> None:
+        self._done.add(key)
+        episode = self._episode(start, end, stamps, expected)
+        if episode.transitions:
+            out.append(episode)
+        else:
+            self.empty_episodes += 1
 
     def _episode(self, start, end, stamps: list[int], expected: int) -> EpisodeData:
         episode_id = self._next_id
@@ -510,9 +557,8 @@ class TransitionBuilder:
                            truncated=end is None)
 
     def _forget_old(self) -> None:
-        """Drop samples no open episode can still claim (keeps memory bounded)."""
-        open_starts = [ev.stamp_ns for n, ev in self._starts.items()
-                       if (n, ev.stamp_ns) not in self._done]
+        """Drop samples and records no open episode can still claim (bounded memory)."""
+        open_starts = [self._starts[k].stamp_ns for k in self.open_episodes()]
         # with no episode open, the newest states may still belong to one whose start record
         # comes in the next split (recorded just after its first state): keep the last second
         horizon = min(open_starts) if open_starts else self._newest_ns - self.KEEP_UNCLAIMED_NS
@@ -520,9 +566,11 @@ class TransitionBuilder:
         for stamp in old:
             del self._samples[stamp]
         self.dropped_samples += len(old)
-        for number in [n for n, ev in self._starts.items() if (n, ev.stamp_ns) in self._done]:
-            del self._starts[number]
-            self._ends.pop(number, None)
+        for key in [k for k in self._starts if k in self._done]:
+            del self._starts[key]
+            self._caps.pop(key, None)
+        for key in [k for k, end in self._ends.items() if end.stamp_ns < horizon]:
+            del self._ends[key]   # ends before every open start: orphans (latched history)
 
 
 # --------------------------------------------------------------------------- node parameters
@@ -534,7 +582,7 @@ class BridgeParams:
     backend: str = "sim"                 # "sim": the twin on a wall-clock timer; "serial": robot
     run_config: str = ""                 # RunConfig YAML shared by the nodes ("" = defaults)
     auto_reset: bool = True              # start the next episode by itself when one ends
-    max_episodes: int = 0                # stop publishing after this many episodes (0 = never)
+    max_episodes: int = 0                # idle after this many episodes; states go on (0 = never)
     eval_every: int = 5                  # every N-th episode is a noise-free evaluation (0 never)
     realtime_priority: int = 0           # SCHED_FIFO priority of the node's threads (0 = normal)
     wait_for_subscribers: int = 0        # hold the first tick until joint states have this many

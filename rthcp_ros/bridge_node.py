@@ -21,7 +21,9 @@ the host's part of the serial path (State bytes read -> joint state published).
 
 Episodes: published on /rthcp/episode; one ends on a safety trip, the task's termination,
 its step limit or a /furuta/reset call; the next starts after the reset (the twin restarts
-at rest; the robot runs HomingRoutine).
+at rest; the robot runs HomingRoutine). A reset call while a reset is under way is ignored.
+Stopping the node (SIGINT, SIGTERM, a dead tick thread) ends the running episode with a
+truncated end record at its newest state.
 """
 from __future__ import annotations
 
@@ -91,6 +93,7 @@ class BridgeNode(Node):
         self.episode_return = 0.0
         self.last_return = float("nan")
         self._start_stamp_ns = 0
+        self._last_tick, self._last_stamp_ns = 0, 0   # newest episode state
         self._reset_requested = False
         self.commands_received = 0
         self.commands_ignored = 0              # arrived outside an episode (homing, reset)
@@ -153,12 +156,22 @@ class BridgeNode(Node):
             self._fresh_command = True
 
     def on_reset(self, request, response):
+        """Ends the running episode, or starts the next one when idle. While a reset is
+        under way (reset, homing, start) it is ignored: kept, it would end the next episode
+        at its first tick."""
         with self._lock:
-            self._reset_requested = True
             phase, episode = self.phase, self.episode
+            if phase in ("episode", "idle"):
+                self._reset_requested = True
         response.success = True
-        response.message = (f"episode {episode} ends at the next tick, then reset"
-                            if phase == "episode" else f"reset requested (phase {phase})")
+        if phase == "episode":
+            response.message = f"episode {episode} ends at the next tick, then reset"
+        elif phase == "idle":
+            response.message = f"reset now, then episode {episode} starts"
+        else:
+            response.message = (f"ignored: a reset is already under way (phase {phase}); "
+                                f"episode {episode} starts when it is done")
+            self.get_logger().info(f"/furuta/reset {response.message}")
         return response
 
     # ---------------------------------------------------------------- tick thread
@@ -291,6 +304,7 @@ class BridgeNode(Node):
             return events
         self.episode_tick += 1
         evaluation = self._is_evaluation(self.episode)
+        self._last_tick, self._last_stamp_ns = tick, stamp_ns   # for an end at shutdown
         if self.episode_tick == 0:
             self.episode_return = 0.0
             self._start_stamp_ns = stamp_ns
@@ -329,6 +343,21 @@ class BridgeNode(Node):
 
     def _publish_event(self, event: EpisodeEvent) -> None:
         self.episode_pub.publish(String(data=event.to_json()))
+
+    def _end_running_episode(self, why: str) -> None:
+        """Publish the running episode's end record (truncated: not terminated) at its
+        newest state. Without it the learner would keep the episode open, and a restarted
+        bridge numbers episodes from 0 again."""
+        with self._lock:
+            if self.phase != "episode" or self.episode_tick < 0:
+                return
+            self.phase = "idle"
+            event = EpisodeEvent("end", self.episode, self._last_tick, self._last_stamp_ns,
+                                 terminated=False,
+                                 evaluation=self._is_evaluation(self.episode))
+        self.get_logger().info(f"episode {self.episode} cut short after {self.episode_tick} "
+                               f"ticks ({why}): end record published, truncated")
+        self._publish_event(event)
 
     def _zero(self) -> None:
         try:
@@ -406,7 +435,10 @@ class BridgeNode(Node):
         self._stop.set()
         if self._thread.is_alive():
             self._thread.join(timeout=1.0)
-        self.backend.close()   # 0 V first, then release
+        try:
+            self.backend.close()   # 0 V first, then release
+        finally:
+            self._end_running_episode("bridge stopped")
         # reliable delivery of the last states and records before the writers go away
         for publisher in (self.state_pub, self.episode_pub):
             publisher.wait_for_all_acked(Duration(seconds=1.0))

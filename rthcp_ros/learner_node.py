@@ -13,9 +13,11 @@ it leaves open closed truncated (TransitionBuilder.close_open), and the recovery
 counted (``splits_recovered``, ``messages_recovered``). No split is read twice.
 
 Restart: the newest loadable checkpoint gives the networks and the list of splits already
-learned from; those are read again only to refill the replay buffer (no updates), later
-ones are learned from. The process lowers its own priority (``nice``): the planner and the
-bridge come first on a small machine.
+learned from, and is announced again (a planner started later gets it, latched); those
+splits are read again only to refill the replay buffer (no updates), later ones are learned
+from. An episode that misses ticks (a recorder started or stopped mid-episode) is learned
+from, but its partial return is not logged (EpisodeData.complete). The process lowers its
+own priority (``nice``): the planner and the bridge come first on a small machine.
 """
 from __future__ import annotations
 
@@ -87,10 +89,12 @@ class LearnerNode(Node):
         self._last_saved_version = -1
         self._last_announce = 0.0
         self._t0 = time.monotonic()
-        self._resume()
+        resumed = self._resume()
 
         self.checkpoint_pub = self.create_publisher(String, common.CHECKPOINT,
                                                     common.CHECKPOINT_QOS)
+        if resumed is not None:   # latched: a planner (re)started later plans with it too
+            self._announce(*resumed)
         self.diagnostics = common.Diagnostics(self, p.diagnostics_period_s, self.collect)
         self._stop = threading.Event()
         # an error outside one poll (a checkpoint that cannot be written) ends the node
@@ -100,10 +104,12 @@ class LearnerNode(Node):
 
     # ---------------------------------------------------------------- resume
 
-    def _resume(self) -> None:
+    def _resume(self) -> tuple[Path, int, int] | None:
+        """Networks and learned splits from the newest loadable checkpoint; returns its
+        (path, version, step) to announce, or None when there is none."""
         found = load_latest_checkpoint(self.checkpoint_dir)
         if found is None:
-            return
+            return None
         path, payload = found
         meta = self.learner.load_payload(payload, with_replay=False)
         ros = payload.get("ros") or {}
@@ -113,6 +119,7 @@ class LearnerNode(Node):
         self.get_logger().info(f"resumed from {path}: version {self.learner.stats.version}, "
                                f"step {meta.get('step')}, {len(self.replay_only)} splits "
                                "to re-read for the replay buffer")
+        return path, self.learner.stats.version, int(meta.get("step", 0))
 
     # ---------------------------------------------------------------- worker
 
@@ -190,7 +197,12 @@ class LearnerNode(Node):
         self.learner.learn_recorded(episode.transitions, learn=update)
         if not update:
             return
-        if episode.truncated:   # a partial return is no episode's return: not logged as one
+        if not episode.complete:   # a partial return is no episode's return: not logged
+            if not episode.truncated:
+                self.get_logger().info(
+                    f"episode {episode.episode}: {episode.missing_ticks} ticks not in the "
+                    f"bags (recorded from mid-episode?): learned from "
+                    f"{len(episode.transitions)} transitions, its return not logged")
             return
         self.episodes += 1
         kind = "eval" if episode.evaluation else "train"
@@ -231,10 +243,13 @@ class LearnerNode(Node):
         self._last_announce = time.monotonic()
         for _, old in list_checkpoints(self.checkpoint_dir)[:-self.params.keep_checkpoints]:
             old.unlink(missing_ok=True)
+        self._announce(path, version, step)
+        self.get_logger().info(f"checkpoint version {version} at step {step}: {path}")
+
+    def _announce(self, path: Path, version: int, step: int) -> None:
         self.announced_version, self.announced_path = version, str(path.resolve())
         self.checkpoint_pub.publish(String(data=json.dumps(
             {"path": self.announced_path, "version": version, "step": step})))
-        self.get_logger().info(f"checkpoint version {version} at step {step}: {path}")
 
     # ---------------------------------------------------------------- reporting
 

@@ -322,6 +322,78 @@ def test_an_episode_a_recorder_crash_left_open_is_closed_truncated_and_frees_mem
     assert len(builder._samples) <= 51
 
 
+def _bridge_run(builder: TransitionBuilder, first_k: int, episodes: int, steps: int,
+                leave_last_open: bool) -> list:
+    """One bridge run as the learner reads it: episodes numbered from 0, ticks from 0, each
+    split popped at once; the last episode may lack its end record (the bridge was killed)."""
+    emitted = []
+    for episode in range(episodes):
+        first = first_k + episode * steps
+        builder.add_event(EpisodeEvent("start", episode, episode * steps, T0 + first * DT_NS))
+        for k in range(first, first + steps):
+            builder.add_sample(_sample(k, [0, float(first_k + episode), 0, 0], 1.0))
+        if not (leave_last_open and episode == episodes - 1):
+            builder.add_event(EpisodeEvent("end", episode, (episode + 1) * steps - 1,
+                                           T0 + (first + steps - 1) * DT_NS))
+        emitted += builder.pop_finished()
+    return emitted
+
+
+def test_a_bridge_restart_without_an_end_record_never_joins_two_runs():
+    # run 1 is killed in episode 2 (no end record); run 2 numbers episodes and ticks from 0
+    # again. Keyed by episode number, run 2's episode 2 took run 1's start: one episode of
+    # 198 transitions over both runs, and run 1's episode 2 kept all later states in memory
+    builder = TransitionBuilder(TaskConfig())
+    run1 = _bridge_run(builder, 0, episodes=3, steps=10, leave_last_open=True)
+    assert [(e.episode, len(e.transitions)) for e in run1] == [(0, 9), (1, 9)]
+    run2 = _bridge_run(builder, 1000, episodes=4, steps=10, leave_last_open=False)
+    cut, *rest = run2
+    assert (cut.episode, len(cut.transitions), cut.truncated, cut.terminated) == (2, 9, True,
+                                                                                False)
+    assert not cut.complete and all(e.complete for e in rest)
+    assert [(e.episode, len(e.transitions)) for e in rest] == [(0, 9), (1, 9), (2, 9), (3, 9)]
+    for episode in run2:                       # every transition inside one bridge episode
+        assert all(t.state[1] == t.next_state[1] for t in episode.transitions)
+    assert builder.open_episodes() == [] and len(builder._samples) <= 51
+
+
+def test_an_episode_left_open_by_a_restart_is_closed_before_its_number_comes_again():
+    # run 1 ends in episode 9 without an end record; run 2 never reaches episode 9: the open
+    # episode pinned every later state in memory (450 states after run 2's 400)
+    builder = TransitionBuilder(TaskConfig())
+    _bridge_run(builder, 0, episodes=10, steps=50, leave_last_open=True)
+    run2 = _bridge_run(builder, 10_000, episodes=8, steps=50, leave_last_open=False)
+    assert run2[0].episode == 9 and run2[0].truncated and len(run2) == 9
+    assert builder.open_episodes() == [] and len(builder._samples) <= 51
+
+
+def test_latched_records_of_unrecorded_episodes_give_no_episode_and_no_logged_return():
+    # a recorder started at tick 2800 gets the latched records of episodes 0..4 (no states)
+    # and of episode 5 (running since tick 2500): those came out with 0 transitions and
+    # return 0.0, episode 5 with a partial return, all as complete episodes
+    builder = TransitionBuilder(TaskConfig())
+    for episode in range(5):
+        builder.add_event(EpisodeEvent("start", episode, episode * 500,
+                                       T0 + episode * 500 * DT_NS, evaluation=episode == 4))
+        builder.add_event(EpisodeEvent("end", episode, episode * 500 + 499,
+                                       T0 + (episode * 500 + 499) * DT_NS,
+                                       evaluation=episode == 4))
+    builder.add_event(EpisodeEvent("start", 5, 2500, T0 + 2500 * DT_NS))
+    for k in range(2800, 3200):
+        builder.add_sample(_sample(k, [0, np.pi, 0, 0], 0.5))
+        if k == 2999:
+            builder.add_event(EpisodeEvent("end", 5, 2999, T0 + k * DT_NS))
+        if k == 3000:
+            builder.add_event(EpisodeEvent("start", 6, 3000, T0 + k * DT_NS))
+    (partial,) = builder.pop_finished()
+    assert builder.empty_episodes == 5
+    assert partial.episode == 5 and len(partial.transitions) == 199
+    assert partial.missing_ticks == 300 and not partial.truncated and not partial.complete
+    builder.add_event(EpisodeEvent("end", 6, 3199, T0 + 3199 * DT_NS))
+    (whole,) = builder.pop_finished()
+    assert whole.episode == 6 and whole.complete and len(whole.transitions) == 199
+
+
 # --------------------------------------------------------------------------- parameters
 
 @pytest.mark.parametrize("cls, values, name", [
@@ -350,6 +422,19 @@ def test_every_parameter_has_a_description_from_the_field_comment():
         descriptions = describe_fields(cls)
         assert all(descriptions.values()), cls
     assert describe_fields(BridgeParams)["backend"].startswith('"sim"')
+
+
+def test_descriptions_say_what_the_ros_nodes_do_with_the_parameter():
+    # the learner declares the whole schedule section; five fields only the headless runner
+    # reads, and max_episodes said "stop publishing" while the idle bridge publishes on
+    from rthcp_core.config import ScheduleConfig
+    schedule = describe_fields(ScheduleConfig)
+    for name in ("stop_return", "eval_every", "eval_episodes", "final_eval_episodes",
+                 "checkpoint_every"):
+        assert "ROS: ignored" in schedule[name], (name, schedule[name])
+    assert "ROS" not in schedule["learning_starts"]
+    max_episodes = describe_fields(BridgeParams)["max_episodes"]
+    assert "idle" in max_episodes and "stop publishing" not in max_episodes
 
 
 def test_flatten_unflatten_merge_rebuild_the_run_config():

@@ -5,6 +5,7 @@ from __future__ import annotations
 import threading
 import time
 
+import numpy as np
 import pytest
 
 from harness import new_domain_id
@@ -68,3 +69,59 @@ def test_a_dead_tick_thread_leaves_0_v_and_an_error_on_diagnostics(bridge):
     level, message, values = bridge.collect()
     assert level == bridge.diagnostics.ERROR and "twin exploded" in message
     assert values["tick_error"] == "RuntimeError: twin exploded"
+
+
+def test_stopping_the_bridge_mid_episode_publishes_a_truncated_end_record(bridge):
+    # Ctrl-C published no end record: the learner kept the episode open, and the restarted
+    # bridge (numbering from 0 again) let it join the next run's episode of that number
+    events, stamps = [], []
+    bridge._publish_event = events.append
+    bridge._publish_state = lambda stamp_ns, state, applied_v: stamps.append(stamp_ns)
+    bridge.phase = "start"                  # the next tick begins an episode
+    for _ in range(5):
+        bridge._tick_once(0.0, time.monotonic())
+    assert [e.event for e in events] == ["start"]
+    bridge.close()
+    start, end = events
+    assert (end.event, end.episode, end.terminated) == ("end", 0, False)
+    assert end.stamp_ns == stamps[-1] and end.tick == start.tick + 4
+    bridge._end_running_episode("again")               # nothing is running any more
+    assert len(events) == 2
+
+
+class _HomingRobot:
+    """A device whose reset() asks for homing (like SerialBackend), at rest at the centre."""
+    seq = 0
+
+    def reset(self, seed):
+        return False
+
+    def write(self, voltage_v):
+        pass
+
+    def read(self, timeout_s):
+        from rthcp_core.backends import Sample
+        self.seq += 1
+        return Sample(self.seq, self.seq * 0.02, self.seq * 0.02, self.seq * 0.02,
+                      np.zeros(2), np.zeros(2), 0.0)
+
+    def close(self):
+        pass
+
+
+def test_a_reset_call_while_homing_is_ignored_and_does_not_end_the_next_episode(bridge):
+    # the request survived homing: the next episode ended at its first tick
+    from std_srvs.srv import Trigger
+    bridge.backend = _HomingRobot()
+    events = []
+    bridge._publish_event = events.append
+    bridge._publish_state = lambda *args: None
+    bridge.phase, bridge.episode = "start", 0   # the tick thread may have begun one already
+    answers = []
+    for i in range(60):
+        if i == 10 or (bridge.phase == "homing" and len(answers) == 1):
+            answers.append(bridge.on_reset(Trigger.Request(), Trigger.Response()).message)
+        bridge._tick_once(0.0, time.monotonic())
+    assert answers[0].startswith("episode 0 ends") and answers[1].startswith("ignored"), answers
+    assert [(e.event, e.episode) for e in events] == [("start", 0), ("end", 0), ("start", 1)]
+    assert bridge.phase == "episode" and bridge.episode_tick > 10

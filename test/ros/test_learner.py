@@ -112,8 +112,13 @@ def test_learner_skips_a_damaged_split_recovers_a_crash_left_one_and_resumes(gra
     handed_over = load_checkpoint(saved[-1][1])     # networks and counters; no data
     assert "replay" not in handed_over and "imagined" not in handed_over
 
+    heard = len(probe.announcements)
     graph.start("learner", *args, name="learner2")
     assert graph.wait_log("learner2", "resumed from"), graph.procs["learner2"].log()[-3000:]
+    # the resumed checkpoint is announced again (latched): a planner started after the
+    # restart would otherwise plan with random weights until the next checkpoint
+    assert probe.wait_for(lambda: len(probe.announcements) > heard, 30, graph)
+    assert probe.announcements[heard]["path"] == str(saved[-1][1].resolve())
     assert probe.wait_for(lambda: probe.diag("learner", "real_transitions") == expected, 60, graph)
     resumed_updates = probe.diag("learner", "td3_updates")  # restored from the checkpoint
     resumed_version = probe.diag("learner", "version")
@@ -121,6 +126,7 @@ def test_learner_skips_a_damaged_split_recovers_a_crash_left_one_and_resumes(gra
     assert probe.diag("learner", "td3_updates") == resumed_updates   # old data refills the
     assert probe.diag("learner", "version") == resumed_version       # buffer only
     assert resumed_version >= planner_version            # the newest checkpoint written
+    assert probe.announcements[heard]["version"] == resumed_version
     more = write_bag(bags / "run_c", range(3, 4), 1_700_000_200 * 10**9, seed=3)
     assert probe.wait_for(lambda: probe.diag("learner", "real_transitions") == expected + more
                           and probe.diag("learner", "td3_updates", 0) > 0, 60, graph)
@@ -132,3 +138,27 @@ def test_learner_skips_a_damaged_split_recovers_a_crash_left_one_and_resumes(gra
     rows = (ckpts / "episodes.csv").read_text().splitlines()
     # the episode cut short has no return: learned from, not listed; replayed ones not again
     assert rows[0].startswith("episode,evaluation") and len(rows) == 1 + 4 + 1, rows
+
+
+def test_an_episode_missing_ticks_is_learned_from_but_its_return_not_logged(tmp_path):
+    # a recorder started mid-episode: its partial return was logged as the episode's
+    import types
+    from rthcp_core.ros_logic import EpisodeData
+    from rthcp_ros.learner_node import LearnerNode
+    learned = []
+    node = types.SimpleNamespace(
+        learner=types.SimpleNamespace(
+            learn_recorded=lambda transitions, learn: learned.append(len(transitions)),
+            stats=types.SimpleNamespace(version=0, observed_transitions=0)),
+        episodes=0, last_return={"train": float("nan"), "eval": float("nan")},
+        best_eval_return=float("nan"), checkpoint_dir=tmp_path, _t0=time.monotonic(),
+        get_logger=lambda: types.SimpleNamespace(info=lambda *a, **k: None))
+    node._append_episode_row = lambda e, kind: LearnerNode._append_episode_row(node, e, kind)
+    partial = EpisodeData(5, True, False, [object()] * 199, 199.0, missing_ticks=300)
+    whole = EpisodeData(6, True, False, [object()] * 199, 150.0, missing_ticks=0)
+    for episode in (partial, whole):
+        LearnerNode._learn_episode(node, episode, update=True)
+    assert learned == [199, 199]
+    assert node.episodes == 1 and node.best_eval_return == 150.0
+    rows = (tmp_path / "episodes.csv").read_text().splitlines()
+    assert len(rows) == 2 and rows[1].startswith("6,1,0,199,150.000")
