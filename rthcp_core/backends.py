@@ -268,15 +268,21 @@ class SerialBackend:
 
     Missed ticks are device ticks never delivered: in-stream sequence gaps, and across an
     outage the sequence jump from the last State before it to the first one after it. A
-    device that restarted meanwhile numbers its ticks from 0 at boot, so its ``seq`` is the
-    count of its ticks that were missed. A restart shows as States without CONFIGURED, as
-    sequence or device time going back, or, across an outage, as device time that fell
-    behind the host's clock since the last State's stamp: a device up for longer since its
-    restart than before it lags by at least its old uptime, one that went on ticking only
-    by the new State's delay. The limit is 0.5 s, or half the old uptime where that is
-    more, so a long-running device forgives a host that was not scheduled for a while. A
-    Hello while streaming is no restart: the device only ever answers Hello, so it is a
-    late answer to one the host resent just before it reopened the port.
+    restart shows as States without CONFIGURED, as sequence or device time going back, or,
+    across an outage, as device time that fell behind the host's clock since the last
+    State's stamp: a device up for longer since its restart than before it lags by at least
+    its old uptime, one that went on ticking only by the new State's delay. The limit is
+    0.5 s, or half the old uptime where that is more, so a long-running device forgives a
+    host that was not scheduled for a while. A Hello while streaming is no restart: the
+    device only ever answers Hello, so it is a late answer to one the host resent just
+    before it reopened the port.
+
+    A device that restarted after this backend's first State lost its angle references:
+    its encoders count from 0 where the joints were at the restart, so the rotor limit and
+    homing would refer to the wrong centre. That needs a person, so it raises DeviceError
+    (as ever from ``read``, after commanding 0 V) and the backend refuses to open again;
+    ``seq_resets``, ``device_restarts`` and the restarted device's ``seq`` (its ticks since
+    boot, all missed) are counted first.
     """
 
     def __init__(self, config: SerialConfig | None = None, max_voltage_v: float = 4.0,
@@ -302,7 +308,7 @@ class SerialBackend:
         self.firmware: proto.Hello | None = None
         self._command_seq = 0
         self._fresh = True                    # next State starts a new stream
-        self._restarted = False               # ... of a device that restarted meanwhile
+        self._restart_error = ""              # the device restarted: no more streaming
         self._last_seq: int | None = None     # kept across outages for missed_ticks
         self._last_device_us = 0
         self._last_stamp_s = 0.0
@@ -341,6 +347,8 @@ class SerialBackend:
         """Connect and handshake, or raise DeviceError saying why (no retry here)."""
         if self.phase != "closed":
             return
+        if self._restart_error:               # the encoder references are still lost
+            raise DeviceError(self._restart_error)
         _LIVE.add(self)
         try:
             self._connect(time.monotonic())
@@ -368,7 +376,7 @@ class SerialBackend:
             return
         if self._port is not None:
             try:
-                self._send(proto.Command(self._next_command_seq(), 0))
+                self._send_command(0)
                 self._port.flush()
             except Exception:  # noqa: BLE001 - best effort on a possibly dead port
                 pass
@@ -413,7 +421,7 @@ class SerialBackend:
             self.counters["writes_dropped"] += 1   # the firmware watchdog holds 0 V
             return
         try:
-            self._send(proto.Command(self._next_command_seq(), mv))
+            self._send_command(mv)
             self.counters["commands"] += 1
         except _SERIAL_ERRORS as exc:
             self._outage(exc, time.monotonic())
@@ -443,10 +451,13 @@ class SerialBackend:
 
     # ---------------------------------------------------------------- internals
 
-    def _next_command_seq(self) -> int:
-        seq = self._command_seq
-        self._command_seq = (seq + 1) & 0xFFFFFFFF
-        return seq
+    def _send_command(self, voltage_mv: int) -> None:
+        """A Command with the next seq; numbered and sent under one lock, so the read and
+        write threads never send the same seq or send them out of order."""
+        with self._io_lock:
+            seq = self._command_seq
+            self._command_seq = (seq + 1) & 0xFFFFFFFF
+            self._send(proto.Command(seq, voltage_mv))
 
     def _send(self, msg: proto.Message) -> None:
         with self._io_lock:
@@ -485,7 +496,7 @@ class SerialBackend:
     def _zero_quietly(self) -> None:
         if self._port is not None and self.phase == "streaming":
             try:
-                self._send(proto.Command(self._next_command_seq(), 0))
+                self._send_command(0)
             except Exception:  # noqa: BLE001 - the caller's exception matters more
                 pass
 
@@ -699,52 +710,68 @@ class SerialBackend:
             raise ProtocolVersionError(f"{self.config.port!r}: firmware reports a protocol "
                                        f"version mismatch: {fault.detail}")
 
-    def _device_restarted(self) -> None:
-        self.counters["device_restarts"] += 1
-        self._fresh = True
-        self._restarted = True
+    def _device_restarted(self, state: proto.State, why: str) -> None:
+        """A restart after the first State: count it, then raise DeviceError (class doc)."""
+        counters = self.counters
+        counters["device_restarts"] += 1
+        counters["seq_resets"] += 1
+        counters["missed_ticks"] += state.seq      # its ticks since boot, none delivered
+        if self._fresh:
+            counters["outage_missed_ticks"] += state.seq
+        self._restart_error = (
+            f"{self.config.port!r}: the device restarted ({why}, seq {self._last_seq} -> "
+            f"{state.seq}); its encoder counts now start from where the joints were at the "
+            "restart, so every angle, the rotor limit and homing would refer to the wrong "
+            "centre. The motor was left at 0 V. Centre the rotor, let the pendulum hang "
+            "still, and restart the bridge")
+        self.last_error = self._restart_error
+        raise DeviceError(self._restart_error)
 
-    def _classify(self, state: proto.State, rx_s: float) -> tuple[int, bool] | None:
-        """(ticks lost since the previous delivered State, whether a new device session
-        began), or None for a duplicate. The session continues when seq and device time both
-        moved forward, the device did not lose its Config and, across an outage, device
-        time moved on as far as host time did (class doc); a new one counts from 0."""
-        last = self._last_seq
-        if last is None:                          # the first State ever: nothing before it
-            return 0, True
-        gap = (state.seq - last) & 0xFFFFFFFF
-        if gap == 0 and state.device_time_us == self._last_device_us and not self._restarted:
+    def _classify(self, state: proto.State, rx_s: float) -> tuple[int, str] | None:
+        """(ticks lost since the previous delivered State, why the device restarted: "" if
+        it did not), or None for a duplicate. Called once a State was delivered. The session
+        continues when seq and device time both moved forward and, across an outage,
+        device time moved on as far as host time did (class doc)."""
+        gap = (state.seq - self._last_seq) & 0xFFFFFFFF
+        if gap == 0 and state.device_time_us == self._last_device_us:
             return None
-        forward = not self._restarted and 0 < gap <= 0x7FFFFFFF and \
-            state.device_time_us > self._last_device_us
-        if forward and self._fresh:
+        if not (0 < gap <= 0x7FFFFFFF and state.device_time_us > self._last_device_us):
+            return state.seq, "its tick count or clock went back"
+        if self._fresh:
             host_s = rx_s - self._last_stamp_s
             lag_s = host_s - (state.device_time_us - self._last_device_us) * 1e-6
-            forward = lag_s <= max(_SAME_SESSION_TOLERANCE_S, 0.5e-6 * self._last_device_us) \
-                + self._clock.drift * host_s
-        return (gap - 1, False) if forward else (state.seq, True)
+            if lag_s > max(_SAME_SESSION_TOLERANCE_S, 0.5e-6 * self._last_device_us) \
+                    + self._clock.drift * host_s:
+                return state.seq, f"its clock fell {lag_s:.1f} s behind the host's across " \
+                    "the outage"
+        return gap - 1, ""
 
     def _on_state(self, state: proto.State, rx_s: float) -> None:
+        first = self._last_seq is None            # the first State ever: nothing before it
         if not state.flags & proto.StatusFlag.CONFIGURED:
-            # the device lost its Config (it restarted without our noticing): configure again
-            self._device_restarted()
             self.counters["states_before_handshake"] += 1
+            if not first:
+                self._device_restarted(state, "it lost its Config")
+            # lost right after the handshake, before any State: configure it again
+            self.counters["device_restarts"] += 1
             self.phase = "hello"
             self._phase_deadline = rx_s + self.config.handshake_timeout_s
             self._send(proto.Hello(proto.PROTOCOL_VERSION, HOST_NAME, HOST_VERSION))
             self._last_sent = rx_s
             return
-        verdict = self._classify(state, rx_s)
-        if verdict is None:
-            self.counters["duplicate_states"] += 1
-            return
-        lost, new_session = verdict
+        lost = 0
+        if not first:
+            verdict = self._classify(state, rx_s)
+            if verdict is None:
+                self.counters["duplicate_states"] += 1
+                return
+            lost, why = verdict
+            if why:
+                self._device_restarted(state, why)
         counters = self.counters
         counters["states"] += 1
-        if self._last_seq is not None:
-            if new_session:
-                counters["seq_resets"] += 1
-            if self._fresh:                       # across an outage or a restart
+        if not first:
+            if self._fresh:                       # across an outage
                 counters["outage_missed_ticks"] += lost
             elif lost:
                 counters["seq_gaps"] += 1
@@ -756,10 +783,10 @@ class SerialBackend:
         device_s = state.device_time_us * 1e-6
         angles = np.array((state.rotor_counts, state.pendulum_counts), dtype=float)
         angles *= self._rad_per_count
-        if new_session:
+        if first:
             self._clock.reset()                   # a new device clock
-        if new_session or self._fresh:
-            self._fresh = self._restarted = False
+        if first or self._fresh:
+            self._fresh = False
             self._filter.reset(angles)
             velocities = np.zeros(2)
         else:

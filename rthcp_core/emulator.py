@@ -47,7 +47,7 @@ class FaultInjection:
     drop_probability: float = 0.0      # do not send a State (the host sees a sequence gap)
     garbage_probability: float = 0.0   # send a burst of random bytes before the State
     garbage_bytes: int = 16
-    delay_s: float = 0.0               # hold every State this long before sending it
+    delay_s: float = 0.0               # hold every outgoing frame this long (a slow line, FIFO)
     disconnect_every_s: float = 0.0    # unplug periodically (0: never) ...
     disconnect_for_s: float = 0.5      # ... for this long
     stall_every_s: float = 0.0         # stop responding periodically (0: never) ...
@@ -91,6 +91,9 @@ class FirmwareEmulator:
         self.faults = faults if faults is not None else FaultInjection()
         self.encoder_signs = encoder_signs
         self._encoders = [Encoder(2048, sign) for sign in encoder_signs]
+        # joint angles where the encoders read 0: a real board's counters start at 0 at
+        # power-on, so a reboot moves this to wherever the joints are then
+        self._encoder_zero_rad = np.zeros(2)
         self.drift = drift_ppm * 1e-6
         self._rng = random.Random(seed)
         self._seed = seed
@@ -145,12 +148,14 @@ class FirmwareEmulator:
         """Vanish like an unplugged USB device; reappear (new pty) after ``duration_s``.
 
         ``reboot``: come back as a board powered by the USB cable does, restarted (tick
-        numbers and clock from 0, no Config); otherwise it kept running on its own supply.
+        numbers, clock and encoder counts from 0, no Config); otherwise it kept running on
+        its own supply.
         """
         self._requests.append(lambda now: self._unplug(now, duration_s, reboot))
 
     def reboot(self) -> None:
-        """Restart the firmware with the port kept open (a reset behind a USB-serial chip)."""
+        """Restart the firmware with the port kept open (a reset behind a USB-serial chip):
+        as after ``disconnect(reboot=True)``, the encoders count from where the joints are."""
         self._requests.append(self._reboot)
 
     def stall(self, duration_s: float) -> None:
@@ -248,7 +253,7 @@ class FirmwareEmulator:
         self._not_configured_reported = False
         self._seq = 0
         self._tx = bytearray()
-        self._delayed: deque[tuple[float, int, bytes]] = deque()
+        self._delayed: deque[tuple[float, int | None, bytes]] = deque()   # (due, seq, bytes)
         self._stalled_until = 0.0
         self._reopen_at = math.inf
         self._reboot_on_replug = False
@@ -281,7 +286,8 @@ class FirmwareEmulator:
         if self._encoders[0].counts_per_rev != counts_per_rev:
             self._encoders = [Encoder(counts_per_rev, sign) for sign in self.encoder_signs]
         counts = [_wrap_i32(int(encoder.to_counts(angle)))
-                  for angle, encoder in zip(self._obs[:2], self._encoders)]
+                  for angle, encoder in zip(self._obs[:2] - self._encoder_zero_rad,
+                                            self._encoders)]
         device_us = int((now - self._t0) * (1.0 + self.drift) * 1e6)
         state = proto.State(self._seq & 0xFFFFFFFF, device_us, counts[0], counts[1],
                             self._output_mv, flags)
@@ -319,7 +325,8 @@ class FirmwareEmulator:
             self._host_version_ok = msg.protocol_version == self.hello.protocol_version
             if not self._host_version_ok:
                 self.stats["hello_mismatch"] += 1
-                self._config = None
+                self._config = None        # a host of another version must not drive the motor
+                self._forget_command()
                 self._fault(proto.FaultCode.VERSION_MISMATCH,
                             f"host v{msg.protocol_version}, firmware "
                             f"v{self.hello.protocol_version}")
@@ -328,23 +335,27 @@ class FirmwareEmulator:
             if not self._host_version_ok:
                 self._fault(proto.FaultCode.VERSION_MISMATCH, "Config before a matching Hello")
                 return
+            # any Config, refused or not, starts from 0 V: the watchdog arms only with the
+            # next Command, so the previous one would otherwise drive the motor unguarded
+            self._forget_command()
             problem = _config_problem(msg)
             if problem:
                 self._config = None
-                self._command_mv = 0
                 self._fault(proto.FaultCode.BAD_CONFIG, problem)
                 return
             self._config = msg
-            # a new Config starts from 0 V: the watchdog arms only with the next Command,
-            # so the previous one would otherwise drive the motor unguarded
-            self._command_mv = 0
-            self._clamped = False
-            self._last_command_s = None
-            self._watchdog_tripped = False
             self._not_configured_reported = False
             self._send(msg)
         else:
             self.stats["unexpected_messages"] += 1
+
+    def _forget_command(self) -> None:
+        """No Command in force: 0 V, the watchdog unarmed, no CLAMPED or WATCHDOG flag (the
+        C firmware's device_forget_command)."""
+        self._command_mv = 0
+        self._clamped = False
+        self._last_command_s = None
+        self._watchdog_tripped = False
 
     def _fault(self, code: int, detail: str) -> None:
         self._fault_flag = True
@@ -379,9 +390,6 @@ class FirmwareEmulator:
         frame = proto.encode(state)
         if f.corrupt_probability and self._rng.random() < f.corrupt_probability:
             frame = self._corrupt(frame)
-        if f.delay_s > 0:
-            self._delayed.append((now + f.delay_s, state.seq, frame))
-            return
         self._send_raw(frame, seq=state.seq)
 
     def _corrupt(self, frame: bytes) -> bytes:
@@ -400,10 +408,18 @@ class FirmwareEmulator:
         self._send_raw(frame)
 
     def _send_raw(self, data: bytes, seq: int | None = None, counted: str = "") -> None:
+        """Every outgoing byte passes here; with ``delay_s`` it waits in one FIFO queue,
+        so frames arrive in the order they were made, as on a serial line."""
         if self._master is None:
             return
         if counted:
             self.stats[counted] += len(data)
+        if self.faults.delay_s > 0 or self._delayed:   # behind what is already delayed
+            self._delayed.append((time.monotonic() + self.faults.delay_s, seq, data))
+            return
+        self._transmit(data, seq)
+
+    def _transmit(self, data: bytes, seq: int | None) -> None:
         if len(self._tx) + len(data) > _TX_BUFFER_MAX:   # nobody reads: drop, as a UART would
             self.stats["tx_overflow_bytes"] += len(self._tx) + len(data)
             self._tx.clear()
@@ -431,7 +447,7 @@ class FirmwareEmulator:
         while self._delayed and self._delayed[0][0] <= now:
             _, seq, frame = self._delayed.popleft()
             if self._master is not None and not self._stalled(now):
-                self._send_raw(frame, seq=seq)
+                self._transmit(frame, seq)
         if self._tx and self._master is not None:
             self._write_out()
 
@@ -492,12 +508,15 @@ class FirmwareEmulator:
         self._reboot_on_replug = reboot
 
     def _reboot(self, now: float) -> None:
-        """Power-on state: no Config, seq and device clock from 0 (the pendulum stays put)."""
+        """Power-on state: no Config, seq and device clock from 0, and encoder counts from 0
+        where the joints are now (the pendulum stays put, its angle references move)."""
         reopen_at, step_at = self._reopen_at, self._step_at
-        tx = self._tx
+        tx, delayed = self._tx, self._delayed        # bytes already on their way
         self._reset_firmware()
-        self._tx, self._reopen_at, self._step_at = tx, reopen_at, step_at
+        self._tx, self._delayed = tx, delayed
+        self._reopen_at, self._step_at = reopen_at, step_at
         self._t0 = now
+        self._encoder_zero_rad = np.array(self._obs[:2], dtype=float)
         self.stats["reboots"] += 1
         self._log("firmware emulator: rebooted")
 

@@ -239,17 +239,47 @@ def test_ticks_lost_across_a_reconnect_are_missed_ticks():
     assert diag["seq_gaps"] == 0 and diag["seq_resets"] == 0
 
 
-def test_a_device_that_rebooted_during_the_outage_counts_its_ticks_from_zero():
-    first = ScriptedPort(_states(range(100, 110), t0_us=2_000_000))
+def restarted(why: str) -> str:
+    """The DeviceError a restart raises: how it was seen, what it means, what to do."""
+    return (rf"the device restarted \({why}.*\); its encoder counts now start from where "
+            r"the joints were.*0 V.*Centre the rotor, let the pendulum hang still, and "
+            "restart the bridge")
+
+
+def test_a_device_that_rebooted_during_the_outage_lost_its_angle_references():
+    """A rebooted board's encoders count from 0 where the joints were at the reboot: going
+    on would shift both zeros (here the rotor's by 1.5 rad), so it is a DeviceError, after
+    the restart's counters and with 0 V commanded; the backend will not open again."""
+    rotor_counts = round(1.5 / (2 * math.pi / 2048))
+    first = ScriptedPort([proto.State(100 + k, 2_000_000 + 20_000 * k, rotor_counts, 0, 0,
+                                      proto.StatusFlag.CONFIGURED) for k in range(10)])
     second = ScriptedPort(_states(range(3, 8), t0_us=3 * 20_000))     # seq and clock restarted
-    backend, _ = _scripted_backend([first, second])
-    with backend:
-        _read_n(backend, 10)
+    backend, opened = _scripted_backend([first, second])
+    safe = SafeBackend(backend)
+    with safe:
+        before = [safe.tick(0.5) for _ in range(10)]
+        assert before[-1].sample.angles_rad[0] == pytest.approx(1.5, abs=0.01)
         first.unplug()
-        after = _read_n(backend, 5)
+        with pytest.raises(DeviceError, match=restarted("its tick count or clock went back")):
+            while True:
+                safe.tick(0.05)
         diag = backend.diagnostics()
-    assert after[0].seq == 3 and np.all(after[0].velocities_rad_s == 0.0)
-    assert diag["missed_ticks"] == 3 and diag["seq_resets"] == 1
+    assert diag["phase"] == "closed" and len(opened) == 2 and second.commands == [0]
+    assert diag["missed_ticks"] == diag["outage_missed_ticks"] == 3
+    assert diag["seq_resets"] == diag["device_restarts"] == 1 and diag["states"] == 10
+    assert "restarted" in diag["last_error"]
+    with pytest.raises(DeviceError, match=restarted("")):
+        backend.open()                              # the references are still lost
+    assert len(opened) == 2
+
+
+def test_the_first_state_of_a_backend_is_no_restart_and_an_in_stream_gap_is_counted():
+    port = ScriptedPort(_states([0, 1, 4, 5]))
+    backend, _ = _scripted_backend([port])
+    with backend:
+        assert [s.seq for s in _read_n(backend, 4)] == [0, 1, 4, 5]
+        diag = backend.diagnostics()
+    assert diag["seq_resets"] == diag["device_restarts"] == 0
     # in-stream: a gap of 2 ticks is one gap and 2 missed ticks
     port = ScriptedPort(_states([0, 1, 4, 5]))
     backend, _ = _scripted_backend([port])
@@ -299,18 +329,39 @@ def test_a_silent_device_is_a_stall_on_the_open_port_then_a_reopen():
     assert "stalled" in diag["outage_cause"] and "reopening" in diag["last_error"]
 
 
-def test_a_device_that_lost_its_config_is_configured_again():
+def test_a_device_that_lost_its_config_while_streaming_restarted_and_is_an_error():
     port = ScriptedPort(_states(range(5), t0_us=1_000_000))
     backend, _ = _scripted_backend([port])
     with backend:
         _read_n(backend, 5)
-        # it restarted: unconfigured States from 0; the host's Hello and Config bring it back
-        port._pending = _states(range(3, 6), t0_us=60_000)
-        port.send([proto.State(k, 20_000 * k, 0, 0, 0, 0) for k in range(2)])
+        # it restarted behind the open port: unconfigured States from 0, here from seq 2
+        port.send([proto.State(k, 20_000 * k, 0, 0, 0, 0) for k in (2, 3)])
+        with pytest.raises(DeviceError, match=restarted("it lost its Config")):
+            _read_n(backend, 1)
+        diag = backend.diagnostics()
+    assert diag["device_restarts"] == diag["seq_resets"] == 1 and diag["missed_ticks"] == 2
+    assert port.configs == 1 and port.commands == [0] and diag["outages"] == 0
+
+
+class _RestartingPort(ScriptedPort):
+    """Answers the first Config with unconfigured States (a board that reset just after
+    the handshake, before any State reached the host); configured States after that."""
+
+    def write(self, data):
+        n = super().write(data)
+        if self.configs == 1:
+            self._pending = _states(range(3, 6), t0_us=60_000)
+        return n
+
+
+def test_a_config_lost_before_the_first_state_is_configured_again():
+    port = _RestartingPort([proto.State(k, 20_000 * k, 0, 0, 0, 0) for k in range(2)])
+    backend, _ = _scripted_backend([port])
+    with backend:
         after = _read_n(backend, 3)
         diag = backend.diagnostics()
-    assert [s.seq for s in after] == [3, 4, 5]
-    assert diag["device_restarts"] == 1 and diag["missed_ticks"] == 3
+    assert [s.seq for s in after] == [3, 4, 5] and port.configs == 2
+    assert diag["device_restarts"] == 1 and diag["seq_resets"] == 0
     assert diag["states_before_handshake"] >= 1 and diag["outages"] == 0
 
 
@@ -340,8 +391,8 @@ def test_a_late_hello_answer_while_streaming_is_not_a_restart():
 
 def test_a_device_that_restarted_and_passed_its_old_count_during_an_outage():
     """Seq and device time both moved on across the outage, but the device's clock by 4 s
-    less than the host's: it restarted (up 4.1 s before, 6 s since). Its ticks count from 0
-    and its clock is mapped afresh."""
+    less than the host's: it restarted (up 4.1 s before, 6 s since), and its ticks count
+    from 0: a restart, so an error."""
     first = ScriptedPort(_states(range(200, 205), t0_us=200 * 20_000))
     second = ScriptedPort(_states(range(300, 303), t0_us=300 * 20_000))
     backend, _ = _scripted_backend([first, second])
@@ -349,12 +400,11 @@ def test_a_device_that_restarted_and_passed_its_old_count_during_an_outage():
         _read_n(backend, 5)
         backend._last_stamp_s -= 6.0                # the last State came 6 s ago
         first.unplug()
-        after = _read_n(backend, 3)
+        with pytest.raises(DeviceError, match=restarted(r"its clock fell 4\.\d s behind")):
+            _read_n(backend, 1)
         diag = backend.diagnostics()
-    assert [s.seq for s in after] == [300, 301, 302]
-    assert np.all(after[0].velocities_rad_s == 0.0)
     assert diag["seq_resets"] == 1 and diag["missed_ticks"] == 300
-    assert diag["outage_missed_ticks"] == 300
+    assert diag["outage_missed_ticks"] == 300 and second.commands == [0]
 
 
 def _device_up_for_an_hour(n):

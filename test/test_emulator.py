@@ -5,6 +5,10 @@ a second; the assertions are on behaviour (sequence numbers, echoed voltages, fl
 counters), never on how fast anything was.
 """
 import gc
+import os
+import re
+import select
+import shutil
 import threading
 import time
 
@@ -154,28 +158,133 @@ def test_unplug_and_replug_is_recovered_and_reported(emulator):
     assert emulator.stats["pty_opens"] == 2
 
 
-def test_a_board_rebooted_by_the_unplug_starts_a_new_stream(emulator):
-    with backend_for(emulator, reconnect_backoff_s=0.02, reconnect_backoff_max_s=0.1) as backend:
+RESTARTED = (r"the device restarted \((?P<why>[^,]*), seq (?P<old>\d+) -> (?P<new>\d+)\); "
+             r"its encoder counts now start from where the joints were.*restart the bridge")
+
+
+def read_until_device_error(backend, voltage_v, timeout_s=3.0):
+    """Read (commanding ``voltage_v``) until read() raises DeviceError; its message's match."""
+    with pytest.raises(DeviceError, match=RESTARTED) as error:
+        deadline = time.monotonic() + timeout_s
+        while time.monotonic() < deadline:
+            backend.read(0.05)
+            backend.write(voltage_v)
+    return re.search(RESTARTED, str(error.value))
+
+
+def test_a_board_rebooted_by_the_unplug_lost_its_encoder_zero_and_stops_the_host():
+    """The rotor is off centre (0.5 rad) when a USB-powered board reboots: its encoders
+    count from 0 there. The host must not go on with the shifted zero: DeviceError, with
+    the restart's counters and 0 V on the motor."""
+    with FirmwareEmulator(seed=0, initial_state=[0.5, 0.0, 0.0, 0.0],
+                          record_send_times=True) as emu:
+        backend = backend_for(emu, reconnect_backoff_s=0.02, reconnect_backoff_max_s=0.1)
+        backend.open()
         # 0.8 s of ticks first: the rebooted board's seq and clock must come back below them
         # even when a loaded host takes a while to reconnect and handshake
-        before, after, _ = read_after_fault(backend, stream(backend, 40, voltage_v=0.0),
-                                            lambda: emulator.disconnect(0.3, reboot=True), 5)
+        before = stream(backend, 40, voltage_v=0.0)
+        emu.disconnect(0.3, reboot=True)
+        seen = read_until_device_error(backend, 0.0)
         diag = backend.diagnostics()
-    assert len(after) == 5 and emulator.stats["reboots"] == 1
-    assert after[0].seq < before[-1].seq and after[0].device_time_s < before[-1].device_time_s
-    assert diag["seq_resets"] == 1 and diag["missed_ticks"] == after[0].seq  # from 0 at boot
-    assert [s.seq for s in after] == list(range(after[0].seq, after[0].seq + 5))
+        assert wait_until(lambda: emu.output_voltage_v == 0.0)
+        rebooted = emu.state_log[0]                   # the new session's first State
+    assert emu.stats["reboots"] == 1 and backend.phase == "closed"
+    assert seen["why"] == "its tick count or clock went back"
+    assert int(seen["old"]) >= before[-1].seq > int(seen["new"])
+    assert diag["seq_resets"] == diag["device_restarts"] == 1
+    assert diag["missed_ticks"] == diag["outage_missed_ticks"] == int(seen["new"])
+    assert before[-1].angles_rad[0] > 0.4                    # > 130 counts off centre ...
+    assert abs(rebooted.rotor_counts) <= 2 and abs(rebooted.pendulum_counts) <= 2  # ... 0
 
 
-def test_a_firmware_reset_behind_an_open_port_is_configured_again(emulator):
+def test_a_firmware_reset_behind_an_open_port_stops_the_host_at_0_v(emulator):
     with backend_for(emulator) as backend:
         stream(backend, 5, voltage_v=0.5)
+        assert wait_until(lambda: emulator.output_voltage_v == 0.5)
         emulator.reboot()
-        after, _ = read_through_outage(backend, 5, voltage_v=0.5)
+        seen = read_until_device_error(backend, 0.5)
         diag = backend.diagnostics()
-    assert len(after) == 5 and diag["device_restarts"] == 1 and diag["outages"] == 0
-    assert diag["missed_ticks"] == after[0].seq and emulator.stats["configs"] == 2
-    assert after[-1].applied_voltage_v == 0.5 and after[-1].flags & StatusFlag.CONFIGURED
+    assert seen["why"] == "it lost its Config" and emulator.stats["reboots"] == 1
+    assert diag["device_restarts"] == 1 and diag["outages"] == 0
+    assert diag["missed_ticks"] == int(seen["new"])
+    assert emulator.stats["configs"] == 1 and emulator.output_voltage_v == 0.0
+
+
+def test_a_reboot_zeroes_the_encoders_where_the_joints_are():
+    """A real board's counters are 0 at power-on: after a reboot the counts are relative
+    to where the joints were then. Firmware logic driven directly (no thread, no pty)."""
+    emu = FirmwareEmulator(seed=0)
+    emu.state_log = {}
+    counts_per_rad = 2048 / (2 * np.pi)
+
+    def joints_at(theta, alpha):
+        emu._step_physics()                  # the last tick's motion; the joints end up here
+        emu._obs = np.array([theta, alpha, 0.0, 0.0])
+
+    emu._obs = np.array([1.5, 1.0, 0.0, 0.0])
+    emu._tick(0.0)
+    assert (emu.state_log[0].rotor_counts, emu.state_log[0].pendulum_counts) == \
+        (round(1.5 * counts_per_rad), round(1.0 * counts_per_rad))   # from the start's zero
+    joints_at(1.5, 1.0)
+    emu._reboot(0.01)
+    emu._tick(0.01)
+    assert (emu.state_log[0].rotor_counts, emu.state_log[0].pendulum_counts) == (0, 0)
+    joints_at(1.6, 0.8)
+    emu._tick(0.03)
+    assert (emu.state_log[1].rotor_counts, emu.state_log[1].pendulum_counts) == \
+        (round(0.1 * counts_per_rad), round(-0.2 * counts_per_rad))
+
+
+def test_a_delayed_line_keeps_the_order_of_every_frame():
+    """delay_s holds every outgoing frame, in order: a State made before the Hello answer
+    arrives before it (a serial line cannot reorder), and the Config echo after both."""
+    from rthcp_core.protocol import Config, Hello, StreamParser
+    emu = FirmwareEmulator(seed=0, faults=FaultInjection(delay_s=0.05))
+    emu._open_pty()
+    try:
+        now = time.monotonic()
+        emu._tick(now)                               # an unconfigured State
+        emu._handle(Hello(1, "rthcp-host"), now)
+        emu._handle(Config(2048, 4000, 100), now)
+        emu._tick(now)
+        assert not select.select([emu._slave], [], [], 0)[0]   # nothing before the delay
+        emu._flush(now + 1.0)
+        data = b""
+        while select.select([emu._slave], [], [], 0.2)[0]:
+            data += os.read(emu._slave, 4096)
+    finally:
+        emu._close_pty()
+        shutil.rmtree(emu._own_dir, ignore_errors=True)
+    kinds = [type(m).__name__ for m in StreamParser().feed(data)]
+    assert kinds == ["State", "Hello", "Config", "State"], kinds
+    assert emu.stats["states_sent"] == 2
+
+
+def test_a_refused_config_or_a_mismatched_hello_forgets_the_command():
+    """As the C firmware (device_forget_command): a refused Config and a Hello of another
+    version leave no CLAMPED or WATCHDOG flag and no Command, only 0 V."""
+    from rthcp_core.protocol import Command, Config, Hello
+    stale = StatusFlag.CLAMPED | StatusFlag.WATCHDOG
+    for refusal in (Config(2048, 20000, 100), Hello(2, "rthcp-host")):
+        emu = FirmwareEmulator(seed=0)
+        emu.state_log = {}
+        emu._handle(Hello(1, "rthcp-host"), 0.0)
+        emu._handle(Config(2048, 4000, 100), 0.0)
+        emu._handle(Command(0, 5000), 0.0)             # clamped to 4 V
+        emu._tick(0.01)
+        emu._tick(0.2)                                 # the 100 ms watchdog trips
+        assert emu.state_log[1].flags & stale == stale
+        emu._handle(refusal, 0.21)
+        for k, now in ((2, 0.22), (3, 0.24)):
+            emu._tick(now)
+            state = emu.state_log[k]
+            assert not state.flags & stale and state.applied_voltage_mv == 0, (refusal, state)
+            assert not state.flags & StatusFlag.CONFIGURED
+        assert not emu.watchdog_tripped and emu._last_command_s is None
+        emu._handle(Hello(1, "rthcp-host"), 0.25)      # configured again: still 0 V, unarmed
+        emu._handle(Config(2048, 4000, 100), 0.25)
+        emu._tick(0.5)
+        assert emu.state_log[4].applied_voltage_mv == 0 and not emu.state_log[4].flags & stale
 
 
 def test_writes_from_another_thread_survive_an_unplug(emulator):
