@@ -184,6 +184,10 @@ class BridgeNode(Node):
         except Exception as err:  # noqa: BLE001 - the motor must see 0 V, then the node ends
             self.tick_error = f"{type(err).__name__}: {err}"
             self._zero()
+            try:     # now: the node ends before its diagnostics timer would fire again
+                self.diagnostics.publish()
+            except Exception:  # noqa: BLE001 - the original error matters more
+                pass
             raise
 
     def _run_ticks(self) -> None:
