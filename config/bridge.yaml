@@ -23,4 +23,5 @@ bridge:
       port: /dev/ttyACM0      # backend: serial only
       stall_timeout_s: 0.5    # no valid frame for this long (nothing waiting to be read): an outage, port kept open
       stall_reopen_s: 2.0     # silent this long: reopen the port (an unplug is an I/O error, seen at once)
+      clock_drift_ppm: 200.0  # device clock up to this much slower than the host's; a ceramic-resonator board (Arduino Mega, Uno) needs 5000
       spin_before_state_s: 0.001  # poll from 1 ms before each State is due (to 1 ms after) instead of sleeping: the pty read then waits 0.07 ms, not 0.16 (p50); about 5 % of a core

@@ -300,7 +300,7 @@ class SerialBackend:
         # counts -> rad for both joints at once: the same products as Encoder.to_radians
         self._rad_per_count = np.array([e.sign * e.rad_per_count for e in self._encoders])
         self._filter = VelocityFilter(c.period_s, c.velocity_cutoff_rad_s)
-        self._clock = DeviceClock()
+        self._clock = DeviceClock(c.clock_drift_ppm)
         self._parser = proto.StreamParser()
         self._port = None
         self._queue: deque[Sample] = deque()

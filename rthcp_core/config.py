@@ -309,6 +309,9 @@ class SerialConfig:
     velocity_cutoff_rad_s: float = 50.0      # the robot's velocity filter (as TwinConfig)
     spin_before_state_s: float = 0.0         # poll (busy) this long before a State is due
     #                                          and after; 0 = block in select throughout
+    clock_drift_ppm: float = 200.0           # how much slower than the host's the device's
+    #                                          clock may run: crystals (Teensy) < 100, ceramic
+    #                                          resonators (Arduino Mega, Uno) up to 5000
 
     def __post_init__(self) -> None:
         _require(isinstance(self.port, str) and self.port != "", "SerialConfig.port",
@@ -316,7 +319,9 @@ class SerialConfig:
         _positive(self, "baud", "write_timeout_s", "handshake_timeout_s", "stall_timeout_s",
                   "stall_reopen_s", "reconnect_backoff_s", "reconnect_backoff_max_s",
                   "counts_per_rev", "watchdog_ms", "period_s")
-        _non_negative(self, "velocity_cutoff_rad_s", "spin_before_state_s")
+        _non_negative(self, "velocity_cutoff_rad_s", "spin_before_state_s", "clock_drift_ppm")
+        _require(self.clock_drift_ppm <= 20000, "SerialConfig.clock_drift_ppm",
+                 self.clock_drift_ppm, "must be <= 20000 (2 %): no clock is that far off")
         _require(self.spin_before_state_s < 0.5 * self.period_s,
                  "SerialConfig.spin_before_state_s", self.spin_before_state_s,
                  f"must be < half the device period ({0.5 * self.period_s} s)")

@@ -480,3 +480,24 @@ def test_an_outage_seen_by_a_write_during_a_stall_still_reconnects():
         diag = backend.diagnostics()
     assert got == [500] and len(opened) == 2, diag
     assert diag["reconnects"] == 1
+
+
+def test_a_device_clock_slower_than_the_drift_allowance_falls_behind_unless_configured():
+    """A ceramic resonator (Arduino Mega) can run 0.3 % slow: with the crystal-sized 200 ppm
+    allowance the stamps fall seconds behind in an hour; clock_drift_ppm covers it."""
+    def worst_lag_s(drift_ppm):
+        clock = DeviceClock(drift_ppm)
+        rng = np.random.default_rng(0)
+        worst = 0.0
+        for k in range(0, 180_000, 10):                 # an hour at 50 Hz, every 10th State
+            device_s = k * 0.02
+            host_s = device_s * 1.003 + 5.0             # the device clock 3,000 ppm slow
+            stamp = clock.map(device_s, host_s + rng.exponential(0.002))
+            worst = max(worst, host_s - stamp)
+        return worst
+
+    assert worst_lag_s(200.0) > 2.0
+    assert worst_lag_s(5000.0) < 0.01
+    assert SerialBackend(SerialConfig(clock_drift_ppm=5000.0))._clock.drift == 5e-3
+    with pytest.raises(ValueError, match="clock_drift_ppm = 30000.0"):
+        SerialConfig(clock_drift_ppm=30000.0)
