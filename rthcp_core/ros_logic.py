@@ -7,8 +7,10 @@ reaches it without a DDS graph:
   wrong names, wrong lengths and non-finite values with the field named;
 * ``plan_points`` / ``check_plan`` are the two ends of ``/rthcp/plan`` (a
   ``trajectory_msgs/JointTrajectory`` of voltages at ``time_from_start = (d + j) * dt``);
-* ``StampTicks`` maps a state's ``header.stamp`` back to the executor's tick counter, which is how
-  a plan (stamped with the state it was planned from) finds the ticks it is for;
+* ``StampTicks`` derives a node's tick from each state's ``header.stamp`` (an outage skips
+  ticks) and maps a stamp back to its tick, which is how a plan (stamped with the state it was
+  planned from) finds the ticks it is for; ``EpisodeStarts`` finds the tick an episode starts at;
+* ``ExecutorLogic`` / ``PlannerLogic`` are the executor and the planner's bookkeeping;
 * ``TransitionBuilder`` cuts recorded joint states into transitions at the episode records, so no
   transition is ever stitched across a reset;
 * the node parameter dataclasses and ``flatten`` / ``describe_fields`` back the parameter
@@ -189,9 +191,31 @@ class StampTicks:
     """
 
     def __init__(self, period_s: float, history: int = 512) -> None:
+        self.period_ns = int(round(period_s * NS_PER_S))
         self.tolerance_ns = int(0.5 * period_s * NS_PER_S)
         self._stamps: deque[tuple[int, int]] = deque(maxlen=history)   # (stamp, tick)
         self._ticks: dict[int, int] = {}
+        self.skipped = 0               # ticks that no joint state came for (stamp gaps)
+
+    def advance(self, stamp_ns: int) -> int:
+        """The tick of the next joint state, recorded: the last tick plus the periods its stamp
+        is past the last stamp (rounded, at least 1). Ticks the bridge never published (a
+        serial outage) are so skipped, and the actions planned for them count as past; a
+        stamp that repeats or steps back (a clock offset change) still advances one tick."""
+        if not self._stamps:
+            tick = 0
+        else:
+            last_ns, last_tick = self._stamps[-1]
+            steps = max(1, round((stamp_ns - last_ns) / self.period_ns))
+            self.skipped += steps - 1
+            tick = last_tick + steps
+        self.record(stamp_ns, tick)
+        return tick
+
+    @property
+    def newest(self) -> tuple[int, int] | None:
+        """(stamp_ns, tick) of the newest state recorded, or None before the first."""
+        return self._stamps[-1] if self._stamps else None
 
     def record(self, stamp_ns: int, tick: int) -> None:
         """A repeated stamp maps to its newest tick, and keeps it when the older copy ages
@@ -213,13 +237,65 @@ class StampTicks:
         return self._ticks[best_ns] if abs(best_ns - stamp_ns) <= self.tolerance_ns else None
 
 
+class EpisodeStarts:
+    """The tick each episode starts at, from the /rthcp/episode records, for a node that
+    counts its ticks with ``StampTicks`` (the executor, the planner).
+
+    A start record names the stamp of the episode's first state. It may come before that
+    state (the bridge publishes it first) or after it (the state's callback ran first):
+    ``on_event`` returns the start tick at once when that state was already counted, else
+    ``on_tick`` says so at the state. Duplicates and records not newer than the newest one
+    applied (latched re-deliveries to a node that starts late) change nothing.
+    """
+
+    def __init__(self, stamps: StampTicks) -> None:
+        self.stamps = stamps
+        self.in_episode = True                       # until a record says otherwise
+        self.start_tick: int | None = None           # tick the newest episode started at
+        self._pending_ns: int | None = None          # a start whose state has not come yet
+        self._newest: tuple[int, int] | None = None  # (stamp_ns, 0 start | 1 end) applied
+
+    def on_event(self, event: Any) -> tuple[bool, int | None]:
+        """(applied, start tick) for an ``rthcp_core.bag.EpisodeEvent``; the start tick only
+        when a start takes effect now, at a state already counted (a late record)."""
+        key = (int(event.stamp_ns), 0 if event.event == "start" else 1)
+        if self._newest is not None and key <= self._newest:
+            return False, None
+        self._newest = key
+        self._pending_ns = None
+        self.in_episode = event.event == "start"
+        if not self.in_episode:
+            return True, None
+        newest = self.stamps.newest
+        if newest is None or event.stamp_ns > newest[0] + self.stamps.tolerance_ns:
+            self._pending_ns = int(event.stamp_ns)
+            return True, None
+        tick = self.stamps.tick_of(event.stamp_ns)
+        if tick is None:       # began before this node's history: nothing of it to undo
+            return True, None
+        self.start_tick = tick
+        return True, tick
+
+    def on_tick(self, stamp_ns: int, tick: int) -> bool:
+        """Whether the state just counted at ``tick`` is the first of a recorded episode."""
+        if self._pending_ns is None or stamp_ns < self._pending_ns - self.stamps.tolerance_ns:
+            return False
+        self._pending_ns = None
+        self.start_tick = tick
+        return True
+
+
 class ExecutorLogic:
     """The executor node without ROS: states tick an ActionBuffer, plans fill it.
 
     ``on_state`` is called once per accepted joint state and returns the voltage to send
     now; ``on_plan`` files a checked plan under the tick of the state it was planned from.
-    Gaps (fallback ticks) count once a planned action has played and while in an episode,
-    so start-up and homing are not gaps.
+    Ticks follow the stamps (``StampTicks.advance``): after an outage the ticks no state
+    came for are skipped, and their actions count as past. An episode start
+    (``on_episode``) drops the previous episode's queued actions and refuses its late plans;
+    its first d ticks (d: the newest plan's offset) play the fallback, as in the headless
+    runner, and are not gaps. Gaps (fallback ticks) count once a planned action has played
+    and while in an episode, so start-up and homing are not gaps.
     """
 
     def __init__(self, period_s: float, max_voltage_v: float, fallback_voltage_v: float = 0.0,
@@ -233,9 +309,13 @@ class ExecutorLogic:
         self.out_of_bounds = out_of_bounds
         self.buffer = ActionBuffer(fallback_action=fallback_voltage_v / max_voltage_v)
         self.stamps = StampTicks(period_s)
+        self.episodes = EpisodeStarts(self.stamps)
         self.tick = -1                 # last tick popped
+        self.states = 0                # joint states played (= commands sent)
         self.armed = False             # a planned action has played
-        self.in_episode = True         # until episode records say otherwise
+        self.delay_ticks = 0           # d: offset of the newest accepted plan's first point
+        self._hold_until = 0           # ticks before this start an episode: fallback, no gap
+        self.stale_plans = 0           # decided before the running episode's start
         self.gaps = 0
         self.max_consecutive_gaps = 0
         self._consecutive = 0
@@ -245,14 +325,16 @@ class ExecutorLogic:
 
     def on_state(self, stamp_ns: int) -> tuple[float, bool]:
         """(voltage for this tick, whether a plan supplied it); never waits."""
-        tick = self.tick + 1
+        tick = self.stamps.advance(stamp_ns)
+        if self.episodes.on_tick(stamp_ns, tick):
+            self._begin_episode(tick)
         action, from_plan = self.buffer.pop(tick)
         self.tick = tick
-        self.stamps.record(stamp_ns, tick)
+        self.states += 1
         if from_plan:
             self._consecutive = 0
             self.armed = True
-        elif self.armed and self.in_episode:
+        elif self.armed and self.in_episode and tick >= self._hold_until:
             self.gaps += 1
             self._consecutive += 1
             self.max_consecutive_gaps = max(self.max_consecutive_gaps, self._consecutive)
@@ -272,9 +354,38 @@ class ExecutorLogic:
         if decided is None:
             self.unmatched_plans += 1
             raise InvalidInput(f"plan stamped {stamp_ns} ns matches no recent joint state")
+        start = self.episodes.start_tick
+        if start is not None and decided < start:   # planned in the previous episode
+            from rthcp_core.action_buffer import SubmitResult
+            self.stale_plans += 1
+            return SubmitResult(accepted=False, late=False, superseded=False,
+                                dropped_past=0, clamped=0, stored=0)
         self.clamped_efforts += plan.clamped
-        return self.buffer.submit(decided, decided + plan.offset_ticks, plan.actions,
-                                  current_tick=self.tick + 1)
+        result = self.buffer.submit(decided, decided + plan.offset_ticks, plan.actions,
+                                    current_tick=self.tick + 1)
+        if result.accepted:
+            self.delay_ticks = plan.offset_ticks
+        return result
+
+    def on_episode(self, event: Any) -> bool:
+        """An ``rthcp_core.bag.EpisodeEvent``; False when it was a duplicate or older."""
+        applied, start_tick = self.episodes.on_event(event)
+        if start_tick is not None:      # a late record: the planner decides at the next tick
+            self._begin_episode(self.tick + 1)
+        return applied
+
+    def _begin_episode(self, first_decision: int) -> None:
+        """The previous episode's queued actions go (a start record that comes after the
+        new episode's first plan, which DDS does not rule out, drops that plan too: the
+        next one covers); the d ticks from the episode's first decision on play the
+        fallback, no gaps, as in the runner, where no plan can reach them either."""
+        self.buffer.reset(clear_stats=False)
+        self._hold_until = first_decision + self.delay_ticks
+        self._consecutive = 0
+
+    @property
+    def in_episode(self) -> bool:
+        return self.episodes.in_episode
 
     @property
     def consecutive_gaps(self) -> int:
@@ -282,15 +393,17 @@ class ExecutorLogic:
 
     def counters(self) -> dict[str, int]:
         stats = self.buffer.stats
-        return {"ticks": self.tick + 1, "depth": self.buffer.depth(self.tick + 1),
+        return {"ticks": self.states, "skipped_ticks": self.stamps.skipped,
+                "depth": self.buffer.depth(self.tick + 1),
                 "gaps": self.gaps, "max_consecutive_gaps": self.max_consecutive_gaps,
                 "fallback_ticks": stats.gaps, "played": stats.played_actions,
                 "plans_accepted": stats.accepted_plans, "plans_late": stats.late_plans,
                 "plans_superseded": stats.superseded_plans,
                 "plans_ignored": stats.ignored_plans, "plans_refused": self.refused_plans,
-                "plans_unmatched": self.unmatched_plans,
+                "plans_unmatched": self.unmatched_plans, "plans_stale": self.stale_plans,
                 "efforts_clamped": self.clamped_efforts,
-                "actions_dropped_past": stats.dropped_past_actions}
+                # arrived for a past tick, or queued for a tick no state came for (skipped)
+                "actions_dropped_past": stats.dropped_past_actions + stats.expired_actions}
 
 
 class DecisionSchedule:
@@ -298,6 +411,7 @@ class DecisionSchedule:
 
     ``on_state`` says whether the state of this tick starts a decision; a decision due while
     the previous inference still runs is taken on the first tick after it finished (late).
+    Ticks skipped by an outage delay a decision without making it late.
     """
 
     def __init__(self, delay_steps: int) -> None:
@@ -309,25 +423,124 @@ class DecisionSchedule:
         self.busy = False
         self.decisions = 0
         self.late = 0                  # decisions taken after their scheduled tick
+        self._due_while_busy = False
 
-    def on_state(self, active: bool = True) -> bool:
-        self.tick += 1
+    def on_state(self, active: bool = True, tick: int | None = None) -> bool:
+        """``tick``: the state's tick (``StampTicks.advance``); None counts one more."""
+        self.tick = self.tick + 1 if tick is None else tick
         if not active:
             # nothing is due while inactive (between episodes): the first decision after it
             # is on time, not late
             self.next_decision = max(self.next_decision, self.tick + 1)
+            self._due_while_busy = False
             return False
-        if self.busy or self.tick < self.next_decision:
+        if self.tick < self.next_decision:
             return False
-        self.late += self.tick > self.next_decision
+        if self.busy:
+            self._due_while_busy = True
+            return False
+        self.late += self._due_while_busy
+        self._due_while_busy = False
         self.busy = True
         self.decisions += 1
         self.next_decision = self.tick + self.delay_steps
         return True
 
+    def restart(self, tick: int) -> None:
+        """A new episode: its first decision is due at ``tick``, not on the old d-grid."""
+        self.next_decision = tick
+
     def done(self) -> None:
         """The inference in flight finished (published or failed)."""
         self.busy = False
+
+
+@dataclass(frozen=True)
+class DecisionJob:
+    """A decision to take: from the state at ``tick``, within episode ``generation``."""
+
+    tick: int
+    generation: int
+
+
+class PlannerLogic:
+    """The planner node's bookkeeping without ROS or torch: which states start a decision,
+    the mirror of what the executor plays, and episode starts.
+
+    Ticks follow the stamps (``StampTicks.advance``) as in ``ExecutorLogic``, so both skip
+    the same ticks. The mirror ``ActionBuffer`` holds the plans published, with the
+    executor's fallback, so ``pending(k)`` is what the executor plays at k ... k+d-1. At an
+    episode start the mirror is cleared (the executor drops the previous episode's actions
+    and plays the fallback for d ticks) and a decision is due at the start state, as in the
+    headless runner. A decision from the previous episode's states is stale: ``pending``
+    returns None for it and ``record_plan`` refuses it, so it is never published.
+    ``on_state`` / ``on_episode`` run in the ROS callback, ``pending`` / ``record_plan`` in
+    the worker; one lock keeps an episode start and a plan's recording apart.
+    """
+
+    def __init__(self, delay_steps: int, period_s: float, fallback_action: float = 0.0) -> None:
+        import threading
+        from rthcp_core.action_buffer import ActionBuffer
+        self.delay_steps = delay_steps
+        self.stamps = StampTicks(period_s)
+        self.episodes = EpisodeStarts(self.stamps)
+        self.schedule = DecisionSchedule(delay_steps)
+        self.mirror = ActionBuffer(fallback_action=fallback_action)
+        self.generation = 0            # episode starts applied; each decision belongs to one
+        self.stale_decisions = 0       # taken before an episode start: not published
+        self._lock = threading.Lock()
+
+    @property
+    def in_episode(self) -> bool:
+        return self.episodes.in_episode
+
+    @property
+    def tick(self) -> int:
+        newest = self.stamps.newest
+        return -1 if newest is None else newest[1]
+
+    def on_state(self, stamp_ns: int) -> DecisionJob | None:
+        """Count the state's tick; the decision to take from it, if one starts now (the
+        caller holds it until the worker calls ``schedule.done()``)."""
+        with self._lock:
+            tick = self.stamps.advance(stamp_ns)
+            if self.episodes.on_tick(stamp_ns, tick):
+                self._begin_episode(tick)
+            decide = self.schedule.on_state(self.episodes.in_episode, tick)
+            self.mirror.pop(tick)
+            return DecisionJob(tick, self.generation) if decide else None
+
+    def on_episode(self, event: Any) -> bool:
+        """An ``rthcp_core.bag.EpisodeEvent``; False when it was a duplicate or older."""
+        with self._lock:
+            applied, start_tick = self.episodes.on_event(event)
+            if start_tick is not None:        # its start state is past: decide at the next
+                self._begin_episode(self.tick + 1)
+            return applied
+
+    def _begin_episode(self, decide_at: int) -> None:
+        self.mirror.reset(clear_stats=False)
+        self.schedule.restart(decide_at)
+        self.generation += 1
+
+    def pending(self, job: DecisionJob) -> list[float] | None:
+        """The d actions the executor plays at job.tick ...; None for a stale decision."""
+        with self._lock:
+            if job.generation != self.generation:
+                self.stale_decisions += 1
+                return None
+            return self.mirror.pending(job.tick, self.delay_steps)
+
+    def record_plan(self, job: DecisionJob, actions: Sequence[float]) -> bool:
+        """Mirror a plan before it is published; False (do not publish) when an episode
+        started while it was computed."""
+        with self._lock:
+            if job.generation != self.generation:
+                self.stale_decisions += 1
+                return False
+            self.mirror.submit(job.tick, job.tick + self.delay_steps, actions,
+                               current_tick=self.tick + 1)
+            return True
 
 
 # --------------------------------------------------------------------------- statistics
@@ -606,7 +819,7 @@ class ExecutorParams:
 
     run_config: str = ""                 # RunConfig YAML (task.period_s, task.max_voltage_v)
     out_of_bounds: str = "clamp"         # plan efforts beyond V_max: "clamp" (count) | "refuse"
-    fallback_voltage_v: float = 0.0      # sent on a tick no plan covers (a gap)
+    fallback_voltage_v: float = 0.0      # sent on a tick no plan covers (a gap); only 0 V
     realtime_priority: int = 0           # SCHED_FIFO priority of the node's threads (0 = normal)
     diagnostics_period_s: float = 1.0    # /diagnostics publication period
 
@@ -615,8 +828,10 @@ class ExecutorParams:
                  "must lie in [0, 99]")
         _require(self.out_of_bounds in ("clamp", "refuse"), "out_of_bounds", self.out_of_bounds,
                  "must be 'clamp' or 'refuse'")
-        _require(math.isfinite(self.fallback_voltage_v), "fallback_voltage_v",
-                 self.fallback_voltage_v, "must be finite")
+        # a gap (a dead planner) must leave the robot at rest, and the planner's mirror
+        # predicts 0 V on uncovered ticks
+        _require(self.fallback_voltage_v == 0.0, "fallback_voltage_v",
+                 self.fallback_voltage_v, "must be 0.0: a tick no plan covers plays 0 V")
         _positive_param(self, "diagnostics_period_s")
 
 

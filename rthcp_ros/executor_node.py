@@ -1,11 +1,14 @@
 """executor: plays one buffered action per joint state; never waits for the planner.
 
-Subscribes /furuta/joint_states (the clock: one tick per accepted state) and /rthcp/plan;
-publishes /furuta/command (std_msgs/Float64MultiArray, one element, volts). A plan is
-stamped with the state it was planned from; that stamp names the executor's tick k and the
-points' time_from_start = (d + j) dt the ticks k + d + j it fills in the rthcp_core
-ActionBuffer. A tick no plan covers plays the fallback (0 V) and counts a gap; gaps are
-counted inside episodes once a planned action has played (start-up and homing are not gaps).
+Subscribes /furuta/joint_states (the clock: each accepted state is one tick, its stamp says
+which: ticks no state came for, in a serial outage, are skipped), /rthcp/plan and
+/rthcp/episode; publishes /furuta/command (std_msgs/Float64MultiArray, one element, volts).
+A plan is stamped with the state it was planned from; that stamp names the executor's tick k
+and the points' time_from_start = (d + j) dt the ticks k + d + j it fills in the rthcp_core
+ActionBuffer. A tick no plan covers plays 0 V and counts a gap; gaps are counted inside
+episodes once a planned action has played (start-up and homing are not gaps). An episode
+start drops the previous episode's actions and plays 0 V for its first d ticks, no gaps, as
+the headless runner does (rthcp_core.ros_logic.ExecutorLogic).
 """
 from __future__ import annotations
 
@@ -46,10 +49,12 @@ class ExecutorNode(Node):
 
         self.command_pub = self.create_publisher(Float64MultiArray, common.COMMAND,
                                                  common.COMMAND_QOS)
+        # the episode records first: when a start record and its state are both waiting, the
+        # executor takes subscriptions in creation order, so the start applies at its state
+        self.create_subscription(String, common.EPISODE, self.on_episode, common.EPISODE_QOS)
         self.create_subscription(JointState, common.JOINT_STATES, self.on_joint_state,
                                  common.JOINT_STATES_QOS)
         self.create_subscription(JointTrajectory, common.PLAN, self.on_plan, common.PLAN_QOS)
-        self.create_subscription(String, common.EPISODE, self.on_episode, common.EPISODE_QOS)
         self.diagnostics = common.Diagnostics(self, self.params.diagnostics_period_s,
                                               self.collect)
         self._msg = Float64MultiArray()
@@ -88,7 +93,7 @@ class ExecutorNode(Node):
         event = common.checked_episode_event(self, msg)
         if event is None:
             return
-        self.logic.in_episode = event.event == "start"
+        self.logic.on_episode(event)
 
     # ---------------------------------------------------------------- reporting
 

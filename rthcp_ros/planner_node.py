@@ -7,10 +7,15 @@ the d actions still pending for ticks k ... k+d-1, and publishes them on /rthcp/
 with the state's stamp.
 
 Pending actions: the planner keeps a mirror ActionBuffer of the plans it published, ticked
-by the same joint states the executor ticks on, and reads ``pending(k, d)`` from it. This is
-exact whenever the executor received every plan (reliable QoS on one host), and needs no
-extra topic or round trip; the executor's late/ignored counters on /diagnostics show when it
-would not be.
+by the same joint states the executor ticks on (ticks from their stamps, skipped ticks
+included), and reads ``pending(k, d)`` from it. This is exact whenever the executor received
+every plan (reliable QoS on one host), and needs no extra topic or round trip; the
+executor's late/ignored counters on /diagnostics show when it would not be. The executor's
+fallback is 0 V (ExecutorParams refuses any other), which the mirror predicts.
+
+Episodes: at a start record the mirror is cleared and the first decision is due at the
+episode's first state (0 V pending), as in the headless runner; a decision taken from the
+previous episode's states is not published (rthcp_core.ros_logic.PlannerLogic).
 
 Weights: /rthcp/checkpoint announces a file; a loader thread reads it and stages the new
 networks; the worker swaps them in between two decisions, never during one. Exploration
@@ -33,13 +38,12 @@ from sensor_msgs.msg import JointState
 from std_msgs.msg import String
 from trajectory_msgs.msg import JointTrajectory, JointTrajectoryPoint
 
-from rthcp_core.action_buffer import ActionBuffer
 from rthcp_core.checkpoint import CheckpointError, load_checkpoint
 from rthcp_core.config import ConfigError
 from rthcp_core.controllers import RTHCPController, TD3Controller
 from rthcp_core.model import make_model
 from rthcp_core.planner import HybridPlanner
-from rthcp_core.ros_logic import DecisionSchedule, PlannerParams, Rolling, \
+from rthcp_core.ros_logic import DecisionJob, PlannerLogic, PlannerParams, Rolling, \
     networks_from_payload, ns_to_stamp, plan_points
 from rthcp_core.td3 import TD3Agent
 from rthcp_core.validation import InvalidInput
@@ -52,7 +56,7 @@ RUN_SECTIONS = ["algorithm", "seed", "delay_steps", "torch_threads", "task", "ph
 
 @dataclass
 class _Job:
-    tick: int
+    decision: DecisionJob
     stamp_ns: int
     state: np.ndarray
 
@@ -96,17 +100,17 @@ class PlannerNode(Node):
         self.delay_steps = self._choose_delay()
         self._warm_up()
 
-        self.mirror = ActionBuffer(fallback_action=0.0)
-        self.schedule = DecisionSchedule(self.delay_steps)
+        # the executor's fallback is 0 V (ExecutorParams refuses others): the mirror's too
+        self.logic = PlannerLogic(self.delay_steps, self.period_s, fallback_action=0.0)
+        self.schedule = self.logic.schedule
         self.explore = self.params.explore_without_episode
-        self.active = True                   # False between an episode end and the next start
         self.refused_states = 0
         self.swaps = 0
         self.swap_failures = 0
         self.decision_failures = 0           # decisions that raised (no plan was sent)
         self.load_ms = Rolling()
         self._job: _Job | None = None
-        self._reset_warm_start = False
+        self._planned_generation = 0         # episode of the last decision (warm start)
         self._staged = None                  # (model, agent, version, step) to swap in
         self._cond = threading.Condition()
         self._stop = threading.Event()
@@ -114,9 +118,11 @@ class PlannerNode(Node):
         self._load_cond = threading.Condition()
 
         self.plan_pub = self.create_publisher(JointTrajectory, common.PLAN, common.PLAN_QOS)
+        # episode records first: with a start record and its state both waiting, the start
+        # applies at its state (subscriptions are taken in creation order)
+        self.create_subscription(String, common.EPISODE, self.on_episode, common.EPISODE_QOS)
         self.create_subscription(JointState, common.JOINT_STATES, self.on_joint_state,
                                  common.JOINT_STATES_QOS)
-        self.create_subscription(String, common.EPISODE, self.on_episode, common.EPISODE_QOS)
         self.create_subscription(String, common.CHECKPOINT, self.on_checkpoint,
                                  common.CHECKPOINT_QOS)
         self.diagnostics = common.Diagnostics(self, self.params.diagnostics_period_s,
@@ -174,24 +180,21 @@ class PlannerNode(Node):
             self.refused_states += 1
             return
         with self._cond:
-            if self.schedule.on_state(self.active):   # hand over; the worker plans
-                self._job = _Job(self.schedule.tick, sample.stamp_ns, sample.state)
+            decision = self.logic.on_state(sample.stamp_ns)
+            if decision is not None:              # hand over; the worker plans
+                self._job = _Job(decision, sample.stamp_ns, sample.state)
                 self._cond.notify()
-        self.mirror.pop(self.schedule.tick)
-        if self.explore and self.active:
+        if self.explore and self.logic.in_episode:
             self.train_ticks += 1
 
     def on_episode(self, msg: String) -> None:
         event = common.checked_episode_event(self, msg)
         if event is None:
             return
-        if event.event == "start":
+        with self._cond:
+            applied = self.logic.on_episode(event)
+        if applied and event.event == "start":
             self.explore = not event.evaluation
-            self.active = True
-            with self._cond:
-                self._reset_warm_start = True
-        else:
-            self.active = False
 
     def on_checkpoint(self, msg: String) -> None:
         try:
@@ -252,31 +255,36 @@ class PlannerNode(Node):
                 if self._stop.is_set():
                     return
                 job, self._job = self._job, None
-                reset, self._reset_warm_start = self._reset_warm_start, False
             if job is None:                  # idle: new weights can go in right away
                 self._swap_if_staged()
                 continue
             try:
-                self._decide(job, reset)
+                self._decide(job)
             except Exception as err:  # noqa: BLE001 - log, keep the node alive, no plan sent
                 self.decision_failures += 1
-                self.get_logger().error(f"decision at tick {job.tick} failed: "
+                self.get_logger().error(f"decision at tick {job.decision.tick} failed: "
                                         f"{type(err).__name__}: {err}")
             finally:
                 with self._cond:
                     self.schedule.done()
 
-    def _decide(self, job: _Job, reset: bool) -> None:
+    def _decide(self, job: _Job) -> None:
         self._swap_if_staged()               # between decisions only
-        if reset and self.hybrid is not None:
-            self.hybrid.reset()
-        d = self.delay_steps
-        pending = self.mirror.pending(job.tick, d)
+        decision, d = job.decision, self.delay_steps
+        pending = self.logic.pending(decision)
+        if pending is None:                  # from the previous episode's states: skipped
+            return
+        if decision.generation != self._planned_generation:   # a new episode: no warm start
+            self._planned_generation = decision.generation
+            if self.hybrid is not None:
+                self.hybrid.reset()
         t0 = time.perf_counter()
         actions = np.asarray(self.controller.decide(job.state, pending, self.explore,
-                                                    start_tick=job.tick + d),
+                                                    start_tick=decision.tick + d),
                              dtype=float).reshape(-1)
         self.plan_times_ms.add((time.perf_counter() - t0) * 1e3)
+        if not self.logic.record_plan(decision, actions):   # an episode started meanwhile
+            return
         msg = JointTrajectory()
         msg.header.stamp.sec, msg.header.stamp.nanosec = ns_to_stamp(job.stamp_ns)
         msg.joint_names = ["rotor"]
@@ -285,8 +293,6 @@ class PlannerNode(Node):
             msg.points.append(JointTrajectoryPoint(
                 effort=[volts], time_from_start=Duration(sec=sec, nanosec=nanosec)))
         self.plan_pub.publish(msg)
-        self.mirror.submit(job.tick, job.tick + d, actions,
-                           current_tick=self.schedule.tick + 1)
 
     # ---------------------------------------------------------------- reporting
 
@@ -299,16 +305,18 @@ class PlannerNode(Node):
                 "t_i_ms_p50": self.plan_times_ms.percentile(50),
                 "t_i_ms_p99": self.plan_times_ms.percentile(99),
                 "t_i_ms_max": self.plan_times_ms.max(),
-                "decisions": self.schedule.decisions, "late_decisions": self.schedule.late,
+                "decisions": self.schedule.decisions - self.logic.stale_decisions,
+                "stale_decisions": self.logic.stale_decisions,
+                "late_decisions": self.schedule.late,
                 "decision_failures": self.decision_failures,
-                "explore": self.explore, "active": self.active,
+                "explore": self.explore, "active": self.logic.in_episode,
                 "noise_std": (self.agent.exploration_std(max(self.train_ticks,
                                                              self.learner_step))
                               if self.explore else 0.0),
                 "checkpoint_version": self.version, "swaps": self.swaps,
                 "swap_failures": self.swap_failures,
                 "checkpoint_load_ms_max": self.load_ms.max(),
-                "states_refused": self.refused_states, "ticks": self.schedule.tick + 1}
+                "states_refused": self.refused_states, "ticks": self.logic.tick + 1}
 
     def collect(self):
         values = self.values()

@@ -11,7 +11,7 @@ from rthcp_core import task as task_fn
 from rthcp_core.bag import EpisodeEvent
 from rthcp_core.config import ConfigError, RunConfig, TaskConfig, from_dict
 from rthcp_core.ros_logic import (BridgeParams, DecisionSchedule, ExecutorLogic,
-                                  ExecutorParams, LearnerParams, PlannerParams,
+                                  ExecutorParams, LearnerParams, PlannerLogic, PlannerParams,
                                   RecorderParams, StampTicks, TickJitter, TransitionBuilder,
                                   JointSample, check_plan, describe_fields, diagnostic_values,
                                   flatten, format_value, joint_state_fields, joint_state_sample,
@@ -161,9 +161,9 @@ def test_executor_counts_gaps_only_after_a_plan_played_and_inside_episodes():
     for k in range(7, 10):                           # the planner died: 0 V and gaps
         assert logic.on_state(T0 + k * DT_NS) == (0.0, False)
     assert logic.gaps == 3 and logic.max_consecutive_gaps == 3
-    logic.in_episode = False                         # homing: fallback, not a gap
-    logic.on_state(T0 + 10 * DT_NS)
-    assert logic.gaps == 3
+    assert logic.on_episode(EpisodeEvent("end", 0, 9, T0 + 9 * DT_NS))
+    logic.on_state(T0 + 10 * DT_NS)                  # homing: fallback, not a gap
+    assert logic.gaps == 3 and not logic.in_episode
 
 
 def test_executor_refuses_bad_and_unmatched_plans_and_counts_them():
@@ -207,6 +207,159 @@ def test_decision_schedule_does_not_call_the_first_decision_after_a_pause_late()
     assert not sched.on_state() and sched.on_state()             # ticks 13, 14: every d
     sched.done()
     assert sched.on_state(active=False) is False and sched.late == 0
+
+
+class _Graph:
+    """ExecutorLogic and PlannerLogic ticked by the same joint states, as the nodes drive
+    them: every decision is published at once (on time), and its actions encode the tick
+    it was decided at (volts = tick / 1000), so a played voltage names its plan."""
+
+    def __init__(self, d: int = 3, horizon: int = 5) -> None:
+        self.d, self.horizon = d, horizon
+        self.executor = ExecutorLogic(DT, 4.0)
+        self.planner = PlannerLogic(d, DT)
+        self.decisions: list[tuple[int, list[float]]] = []   # (tick, pending volts)
+        self.played: dict[int, tuple[float, bool]] = {}      # stamp index -> (V, from plan)
+
+    def state(self, k: int, publish: bool = True) -> None:
+        stamp = T0 + k * DT_NS
+        self.played[k] = self.executor.on_state(stamp)
+        job = self.planner.on_state(stamp)
+        if job is None:
+            return
+        pending = self.planner.pending(job)
+        assert pending is not None
+        self.decisions.append((job.tick, [4.0 * a for a in pending]))
+        actions = [job.tick / 4000.0] * self.horizon
+        assert self.planner.record_plan(job, actions)
+        if publish:
+            _plan(self.executor, k, self.d, actions)
+        self.planner.schedule.done()
+
+    def event(self, kind: str, episode: int, k: int) -> None:
+        event = EpisodeEvent(kind, episode, k, T0 + k * DT_NS)
+        self.executor.on_episode(event)
+        self.planner.on_episode(event)
+
+
+def test_an_outage_skips_its_ticks_on_both_sides_and_drops_their_actions_as_past():
+    # backend serial: no joint states for 0.5 s, then the stream resumes 26 ticks on; the
+    # plans decided before it must not play after it (they did, 560-600 ms old)
+    graph = _Graph(d=3)
+    for k in list(range(11)) + list(range(36, 48)):
+        graph.state(k)
+    ex = graph.executor
+    assert ex.tick == 47 and ex.counters()["ticks"] == 23
+    assert ex.counters()["skipped_ticks"] == 25
+    after = [graph.played[k] for k in range(36, 48)]
+    # ticks 36..38: the decision at 36 reaches tick 39 only, nothing older plays
+    assert after[:3] == [(0.0, False)] * 3
+    assert all(round(v * 1000) >= 36 for v, from_plan in after if from_plan)
+    # the plan decided at tick 9 covered 12..16; its actions (and plan 6's for 11) are past
+    assert ex.counters()["actions_dropped_past"] == 6 and ex.gaps == 3
+    # the planner skipped the same ticks: decided at the first state after the outage,
+    # on time (the outage is not the planner's lateness), predicting the 0 V that played
+    assert (36, [0.0, 0.0, 0.0]) in graph.decisions
+    assert graph.planner.schedule.late == 0
+
+
+def test_decision_schedule_counts_an_outage_as_no_late_decision():
+    sched = DecisionSchedule(2)
+    assert sched.on_state(tick=0) and (sched.done() or True)
+    assert sched.on_state(tick=30) and sched.late == 0    # ticks 1..29 never came
+    sched.done()
+    assert not sched.on_state(tick=31) and sched.on_state(tick=32) and sched.late == 0
+
+
+def test_homing_between_episodes_gives_no_gaps_with_every_plan_on_time():
+    # backend serial: ~3 s of homing between episodes; each episode's first d ticks play
+    # 0 V (no plan can reach them) and are not gaps (they were, d per episode after the first)
+    graph, k = _Graph(d=3), 0
+    for episode in range(4):
+        graph.event("start", episode, k)
+        start = k
+        for _ in range(100):
+            graph.state(k)
+            k += 1
+        graph.event("end", episode, k - 1)
+        for _ in range(150):
+            graph.state(k)
+            k += 1
+        assert graph.played[start] == graph.played[start + 1] == graph.played[start + 2] \
+            == (0.0, False)
+        assert graph.played[start + 3] == (pytest.approx(start / 1000), True)
+    assert graph.executor.gaps == 0 and graph.executor.counters()["plans_late"] == 0
+
+
+def test_a_new_episode_never_plays_or_predicts_the_previous_episodes_plans():
+    # backend sim: episode 1 starts at the tick after episode 0's end, with plans from
+    # episode 0 still queued (they played into it), and the planner on its old d-grid
+    n, d = 20, 3
+    graph = _Graph(d=d)
+    graph.event("start", 0, 0)
+    for k in range(n + 1):
+        graph.state(k)
+    graph.event("end", 0, n)
+    graph.event("start", 1, n + 1)
+    for k in range(n + 1, n + 12):
+        graph.state(k)
+    # the start state is decided from, with 0 V pending, as the runner's tick 0
+    assert (n + 1, [0.0] * d) in graph.decisions
+    assert [graph.played[n + 1 + j] for j in range(d)] == [(0.0, False)] * d
+    assert all(round(v * 1000) >= n + 1
+               for k, (v, from_plan) in graph.played.items() if k > n and from_plan)
+    assert graph.executor.gaps == 0
+    # a plan of episode 0 that arrives now is refused, not played
+    result = _plan(graph.executor, n - 1, d, [0.9] * 5)
+    assert not result.accepted and graph.executor.counters()["plans_stale"] == 1
+
+
+def test_a_start_record_after_its_state_still_drops_the_old_plans():
+    # the record is published first, but the state's callback may run first: the start
+    # then applies to the tick already counted, and the planner decides at the next state;
+    # the executor holds 0 V (no gap) until that decision's plan can play
+    graph = _Graph(d=2)
+    for k in range(10):
+        graph.state(k)
+    graph.event("end", 0, 9)
+    graph.state(10)                          # episode 1's first state, its record not yet in
+    graph.event("start", 1, 10)
+    for k in range(11, 16):
+        graph.state(k)
+    assert (11, [0.0, 0.0]) in graph.decisions
+    assert graph.played[11] == graph.played[12] == (0.0, False)   # old plans dropped
+    assert graph.played[13] == (pytest.approx(0.011), True)
+    assert graph.executor.gaps == 0
+
+
+def test_duplicate_and_older_episode_records_change_nothing():
+    # latched records are re-delivered to a node that (re)starts: the newest one counts
+    logic = ExecutorLogic(DT, 4.0)
+    records = [EpisodeEvent("start", 0, 0, T0), EpisodeEvent("end", 0, 5, T0 + 5 * DT_NS),
+               EpisodeEvent("start", 1, 8, T0 + 8 * DT_NS)]
+    assert [logic.on_episode(r) for r in records] == [True, True, True]
+    for k in range(10):
+        logic.on_state(T0 + k * DT_NS)
+    _plan(logic, 9, 1, [0.5, 0.5])
+    assert [logic.on_episode(r) for r in records] == [False, False, False]
+    assert logic.in_episode and logic.on_state(T0 + 10 * DT_NS) == (2.0, True)
+
+
+def test_a_decision_from_the_previous_episode_is_not_published_or_mirrored():
+    planner = PlannerLogic(2, DT)
+    assert planner.on_state(T0).tick == 0 and (planner.schedule.done() or True)
+    assert planner.on_state(T0 + DT_NS) is None
+    job = planner.on_state(T0 + 2 * DT_NS)   # in flight while the episode changes
+    assert job.tick == 2 and planner.on_state(T0 + 3 * DT_NS) is None
+    planner.on_episode(EpisodeEvent("end", 0, 3, T0 + 3 * DT_NS))
+    planner.on_episode(EpisodeEvent("start", 1, 4, T0 + 4 * DT_NS))
+    assert planner.on_state(T0 + 4 * DT_NS) is None          # busy: due, taken once done
+    assert not planner.record_plan(job, [0.5] * 5) and planner.stale_decisions == 1
+    assert planner.pending(job) is None
+    planner.schedule.done()
+    new = planner.on_state(T0 + 5 * DT_NS)
+    assert new.tick == 5 and planner.pending(new) == [0.0, 0.0]
+    assert planner.schedule.late == 1        # the start's decision waited for the old one
 
 
 # --------------------------------------------------------------------------- transitions
@@ -408,6 +561,9 @@ def test_latched_records_of_unrecorded_episodes_give_no_episode_and_no_logged_re
     (LearnerParams, {"nice": 30}, "nice = 30"),
     (LearnerParams, {"keep_checkpoints": 0}, "keep_checkpoints = 0"),
     (ExecutorParams, {"fallback_voltage_v": "zero"}, "fallback_voltage_v = 'zero'"),
+    # the planner's mirror predicts 0 V on uncovered ticks, and a gap must leave the robot
+    # at rest: another fallback is refused, not silently mispredicted
+    (ExecutorParams, {"fallback_voltage_v": 1.0}, "fallback_voltage_v = 1.0: must be 0.0"),
 ])
 def test_invalid_node_parameters_name_the_parameter_and_value(cls, values, name):
     with pytest.raises(ConfigError, match=name.replace("[", r"\[")):
