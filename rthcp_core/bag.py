@@ -216,7 +216,9 @@ class EpisodeEvent:
     state) or closes ("end": its last state) the episode, so the learner cuts transitions at exact
     stamps and never stitches one across a reset. ``tick`` is the bridge's tick counter at that
     state. ``terminated`` says the end was a termination (rotor limit, failure), not a time limit,
-    so the learner knows whether to bootstrap. ``evaluation`` marks noise-free evaluation episodes.
+    so the learner knows whether to bootstrap. ``truncated`` says the end came before either (the
+    bridge stopped, /furuta/reset): learned from, but its return is no whole episode's.
+    ``evaluation`` marks noise-free evaluation episodes.
     """
 
     event: str
@@ -225,6 +227,7 @@ class EpisodeEvent:
     stamp_ns: int
     terminated: bool = False
     evaluation: bool = False
+    truncated: bool = False
 
     def __post_init__(self):
         if self.event not in EPISODE_EVENTS:
@@ -235,17 +238,20 @@ class EpisodeEvent:
             if isinstance(value, bool) or not isinstance(value, int) or value < 0:
                 raise InvalidInput(f"episode event {name} must be a non-negative integer, "
                                    f"got {name}={value!r}")
-        for name in ("terminated", "evaluation"):
+        for name in ("terminated", "evaluation", "truncated"):
             if not isinstance(getattr(self, name), bool):
                 raise InvalidInput(f"episode event {name} must be a bool, "
                                    f"got {name}={getattr(self, name)!r}")
-        if self.event == "start" and self.terminated:
-            raise InvalidInput("a 'start' episode event cannot have terminated=True")
+        if self.event == "start" and (self.terminated or self.truncated):
+            raise InvalidInput("a 'start' episode event cannot be terminated or truncated")
+        if self.terminated and self.truncated:
+            raise InvalidInput("an episode ends terminated or truncated, not both")
 
     def to_json(self) -> str:
         return json.dumps({"event": self.event, "episode": self.episode,
                            "terminated": self.terminated, "tick": self.tick,
-                           "stamp_ns": self.stamp_ns, "evaluation": self.evaluation},
+                           "stamp_ns": self.stamp_ns, "evaluation": self.evaluation,
+                           "truncated": self.truncated},
                           separators=(",", ":"))
 
     @classmethod
@@ -262,7 +268,8 @@ class EpisodeEvent:
             raise InvalidInput(f"episode event lacks {missing}: {text!r:.200}")
         return cls(event=obj["event"], episode=obj["episode"], tick=obj["tick"],
                    stamp_ns=obj["stamp_ns"], terminated=obj.get("terminated", False),
-                   evaluation=obj.get("evaluation", False))
+                   evaluation=obj.get("evaluation", False),
+                   truncated=obj.get("truncated", False))
 
 
 def encode_episode_event(event: EpisodeEvent) -> bytes:

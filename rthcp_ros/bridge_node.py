@@ -319,8 +319,10 @@ class BridgeNode(Node):
             self.episode_return += float(task_fn.reward(state, action))
         terminated = trip is not None or bool(task_fn.terminated(state, self.task))
         if terminated or self.episode_tick >= self.task.episode_steps or self._reset_requested:
+            cut_short = not terminated and self.episode_tick < self.task.episode_steps
             events.append(EpisodeEvent("end", self.episode, tick, stamp_ns,
-                                       terminated=terminated, evaluation=evaluation))
+                                       terminated=terminated, evaluation=evaluation,
+                                       truncated=cut_short))
             self.last_return = self.episode_return
             self.get_logger().info(
                 f"episode {self.episode} ({'eval' if evaluation else 'train'}) ended after "
@@ -357,8 +359,7 @@ class BridgeNode(Node):
                 return
             self.phase = "idle"
             event = EpisodeEvent("end", self.episode, self._last_tick, self._last_stamp_ns,
-                                 terminated=False,
-                                 evaluation=self._is_evaluation(self.episode))
+                                 truncated=True, evaluation=self._is_evaluation(self.episode))
         self.get_logger().info(f"episode {self.episode} cut short after {self.episode_tick} "
                                f"ticks ({why}): end record published, truncated")
         self._publish_event(event)

@@ -300,6 +300,8 @@ def test_joint_state_and_episode_event_round_trip():
     np.testing.assert_array_equal(eff, [4.5, 0.0])
     event = EpisodeEvent("end", 3, 1500, T0_NS, terminated=True, evaluation=True)
     assert decode_episode_event(encode_episode_event(event)) == event
+    cut = EpisodeEvent("end", 4, 1700, T0_NS, truncated=True)
+    assert decode_episode_event(encode_episode_event(cut)) == cut
     assert EpisodeEvent.from_json('{"event":"start","episode":1,"tick":2,"stamp_ns":3,'
                                   '"future_key":1}') == EpisodeEvent("start", 1, 2, 3)
     assert decode("std_msgs/msg/String", encode_episode_event(event)).data == event.to_json()
@@ -312,6 +314,9 @@ def test_joint_state_and_episode_event_round_trip():
     ('{"event":"end","episode":0,"tick":0,"stamp_ns":0,"terminated":"yes"}', "terminated='yes'"),
     ('{"event":"start","episode":0,"tick":0,"stamp_ns":0,"terminated":true}', "start"),
     ('{"event":"end","episode":0}', "lacks"),
+    ('{"event":"end","episode":0,"tick":0,"stamp_ns":0,"terminated":true,"truncated":true}',
+     "not both"),
+    ('{"event":"end","episode":0,"tick":0,"stamp_ns":0,"truncated":1}', "truncated=1"),
     ("not json", "not JSON"),
 ])
 def test_bad_episode_events_are_refused(text, match):

@@ -83,7 +83,7 @@ def test_stopping_the_bridge_mid_episode_publishes_a_truncated_end_record(bridge
     assert [e.event for e in events] == ["start"]
     bridge.close()
     start, end = events
-    assert (end.event, end.episode, end.terminated) == ("end", 0, False)
+    assert (end.event, end.episode, end.terminated, end.truncated) == ("end", 0, False, True)
     assert end.stamp_ns == stamps[-1] and end.tick == start.tick + 4
     bridge._end_running_episode("again")               # nothing is running any more
     assert len(events) == 2
