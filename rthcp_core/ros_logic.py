@@ -629,7 +629,8 @@ class EpisodeData:
     transitions: list
     episode_return: float
     missing_ticks: int           # ticks expected from the records but not in the bag
-    truncated: bool = False      # no end record: cut short (recorder crash, bridge restart)
+    truncated: bool = False      # cut short: its end record says so (bridge stopped, reset)
+    #                              or never came (recorder crash, bridge killed)
 
     @property
     def complete(self) -> bool:
@@ -767,7 +768,7 @@ class TransitionBuilder:
                            transitions=transitions,
                            episode_return=float(sum(t.reward for t in transitions)),
                            missing_ticks=max(0, expected - len(stamps)),
-                           truncated=end is None)
+                           truncated=end is None or end.truncated)
 
     def _forget_old(self) -> None:
         """Drop samples and records no open episode can still claim (bounded memory)."""

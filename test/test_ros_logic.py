@@ -547,6 +547,19 @@ def test_latched_records_of_unrecorded_episodes_give_no_episode_and_no_logged_re
     assert whole.episode == 6 and whole.complete and len(whole.transitions) == 199
 
 
+def test_an_episode_whose_end_record_says_truncated_is_learned_from_but_not_complete():
+    """The bridge stopped or /furuta/reset mid-episode: every tick recorded, yet its return
+    is no whole episode's (it was logged as one)."""
+    builder = TransitionBuilder(TaskConfig())
+    builder.add_event(EpisodeEvent("start", 0, 0, T0))
+    for k in range(40):
+        builder.add_sample(_sample(k, [0, np.pi, 0, 0], 0.5))
+    builder.add_event(EpisodeEvent("end", 0, 39, T0 + 39 * DT_NS, truncated=True))
+    (cut,) = builder.pop_finished()
+    assert len(cut.transitions) == 39 and cut.missing_ticks == 0
+    assert cut.truncated and not cut.complete and not cut.terminated
+
+
 # --------------------------------------------------------------------------- parameters
 
 @pytest.mark.parametrize("cls, values, name", [
