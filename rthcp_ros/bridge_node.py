@@ -211,13 +211,20 @@ class BridgeNode(Node):
                 wake = time.monotonic()
                 if wake - next_s > self.period_s:   # overrun: restart the schedule
                     next_s = wake
+                slot_s = next_s
                 next_s += self.period_s
                 self.jitter.tick(wake)
-                self._tick_once(0.0, wake)
+                self._tick_once(0.0, wake, slot_s)
             else:
                 self._tick_once(0.1, None)
 
-    def _tick_once(self, timeout_s: float, wake_s: float | None) -> None:
+    def _tick_once(self, timeout_s: float, wake_s: float | None,
+                   slot_s: float | None = None) -> None:
+        """One tick. Sim: ``wake_s`` is when the thread woke, ``slot_s`` the tick's slot in
+        the 50 Hz schedule (default: the wake), which stamps the state: the twin steps one
+        period per tick, and the executor and planner count ticks from stamps, so a thread
+        woken late must not look like a skipped tick. Only an overrun, which restarts the
+        schedule, leaves a gap in the stamps."""
         with self._lock:
             if self.phase == "reset" or (self._reset_requested and self.phase == "idle"):
                 self._begin_reset()
@@ -237,7 +244,8 @@ class BridgeNode(Node):
             stamp_ns = int(sample.stamp_s * 1e9) + self._ros_minus_monotonic_ns
             self.jitter.tick(sample.host_time_s)
         else:
-            stamp_ns = common.now_ns(self)
+            stamp_ns = int((wake_s if slot_s is None else slot_s) * 1e9) \
+                + self._ros_minus_monotonic_ns
         state = sample.state
         with self._lock:
             if self.params.backend == "sim":

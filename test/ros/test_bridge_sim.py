@@ -125,3 +125,15 @@ def test_a_reset_call_while_homing_is_ignored_and_does_not_end_the_next_episode(
     assert answers[0].startswith("episode 0 ends") and answers[1].startswith("ignored"), answers
     assert [(e.event, e.episode) for e in events] == [("start", 0), ("end", 0), ("start", 1)]
     assert bridge.phase == "episode" and bridge.episode_tick > 10
+
+
+def test_sim_states_are_stamped_with_their_slot_not_a_late_wake(bridge):
+    # the executor and planner count ticks from stamps: a thread woken 15 ms late made the
+    # next stamp 35 ms on, a skipped tick and a dropped action, though the twin stepped once
+    stamps = []
+    bridge._publish_state = lambda stamp_ns, state, applied_v: stamps.append(stamp_ns)
+    slot0 = time.monotonic()
+    lateness_s = [0.0, 0.015, 0.001, 0.019, 0.0]
+    for k, late_s in enumerate(lateness_s):
+        bridge._tick_once(0.0, slot0 + 0.02 * k + late_s, slot0 + 0.02 * k)
+    assert np.allclose(np.diff(stamps), 20_000_000, atol=1)
