@@ -100,6 +100,7 @@ class BridgeNode(Node):
         self.stale_ticks = 0                   # episode ticks stepped without a new command
         self._fresh_command = False
         self.read_timeouts = 0
+        self.states_dropped_waiting = 0        # serial: read before the first tick, dropped
         self.tick_error = ""                   # why the tick thread died ("" = it did not)
         self.jitter = TickJitter(self.period_s)
         self.work_ms = Rolling()               # wake -> joint state published
@@ -195,10 +196,13 @@ class BridgeNode(Node):
         wanted = self.params.wait_for_subscribers
         if wanted:
             self.get_logger().info(f"waiting for {wanted} subscribers of {common.JOINT_STATES}")
-            while (self.state_pub.get_subscription_count() < wanted
-                   and not self._stop.is_set()):
-                time.sleep(0.05)
-            time.sleep(0.5)   # discovery is mutual: give the subscribers time to match too
+            until_s = None
+            while not self._stop.is_set():
+                if until_s is None and self.state_pub.get_subscription_count() >= wanted:
+                    until_s = time.monotonic() + 0.5   # discovery is mutual: let them match
+                if until_s is not None and time.monotonic() >= until_s:
+                    break
+                self._idle_wait(0.05)
             if sim:           # the twin's episode starts now, not at construction
                 with self._lock:
                     self.backend.reset(self._episode_seed(0))
@@ -217,6 +221,19 @@ class BridgeNode(Node):
                 self._tick_once(0.0, wake, slot_s)
             else:
                 self._tick_once(0.1, None)
+
+    def _idle_wait(self, duration_s: float) -> None:
+        """Wait before the first tick. A device streams meanwhile: its States are read and
+        dropped (the motor is at 0 V), else the first ticks would replay a backlog of old
+        States the port buffered (or lost when its buffer filled)."""
+        if self.params.backend == "sim":
+            time.sleep(duration_s)
+            return
+        deadline = time.monotonic() + duration_s
+        while (left_s := deadline - time.monotonic()) > 0:
+            with self._lock:
+                sample = self.backend.read(left_s)
+            self.states_dropped_waiting += sample is not None
 
     def _tick_once(self, timeout_s: float, wake_s: float | None,
                    slot_s: float | None = None) -> None:
@@ -409,6 +426,7 @@ class BridgeNode(Node):
                   "commands_ignored": self.commands_ignored,
                   "stale_ticks": self.stale_ticks,
                   "read_timeouts": self.read_timeouts,
+                  "states_dropped_waiting": self.states_dropped_waiting,
                   "tick_error": self.tick_error or "none",
                   "safety_tripped": self.safety.tripped or "none"}
         for name, count in sorted(self.safety.trips.items()):

@@ -137,3 +137,24 @@ def test_sim_states_are_stamped_with_their_slot_not_a_late_wake(bridge):
     for k, late_s in enumerate(lateness_s):
         bridge._tick_once(0.0, slot0 + 0.02 * k + late_s, slot0 + 0.02 * k)
     assert np.allclose(np.diff(stamps), 20_000_000, atol=1)
+
+
+def test_a_device_streaming_while_the_bridge_waits_for_subscribers_is_drained(bridge):
+    # nothing read the port while wait_for_subscribers held the first tick: the first
+    # ticks replayed the States the port had buffered meanwhile (or lost some to overflow)
+    import dataclasses
+    reads = []
+
+    class Streaming:
+        def read(self, timeout_s):
+            reads.append(timeout_s)
+            time.sleep(min(timeout_s, 0.02))
+            return object()
+
+    sim_params, sim_backend = bridge.params, bridge.backend
+    bridge.params = dataclasses.replace(bridge.params, backend="serial")
+    bridge.backend = Streaming()
+    bridge._idle_wait(0.1)
+    assert 3 <= bridge.states_dropped_waiting == len(reads) <= 6
+    bridge.params, bridge.backend = sim_params, sim_backend
+    assert bridge.values(fresh=True)["states_dropped_waiting"] == len(reads)
