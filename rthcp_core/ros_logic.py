@@ -22,6 +22,7 @@ import dataclasses
 import inspect
 import io
 import math
+import threading
 import tokenize
 import typing
 from collections import deque
@@ -31,6 +32,7 @@ from typing import Any, Iterable, Mapping, Sequence
 import numpy as np
 
 from rthcp_core import task as task_fn
+from rthcp_core.action_buffer import ActionBuffer, SubmitResult
 from rthcp_core.config import ConfigError, TaskConfig, _require
 from rthcp_core.validation import InvalidInput
 
@@ -300,7 +302,6 @@ class ExecutorLogic:
 
     def __init__(self, period_s: float, max_voltage_v: float, fallback_voltage_v: float = 0.0,
                  out_of_bounds: str = "clamp") -> None:
-        from rthcp_core.action_buffer import ActionBuffer
         if not abs(fallback_voltage_v) <= max_voltage_v:
             raise InvalidInput(f"fallback_voltage_v = {fallback_voltage_v!r}: must lie within "
                                f"+-{max_voltage_v} V")
@@ -356,7 +357,6 @@ class ExecutorLogic:
             raise InvalidInput(f"plan stamped {stamp_ns} ns matches no recent joint state")
         start = self.episodes.start_tick
         if start is not None and decided < start:   # planned in the previous episode
-            from rthcp_core.action_buffer import SubmitResult
             self.stale_plans += 1
             return SubmitResult(accepted=False, late=False, superseded=False,
                                 dropped_past=0, clamped=0, stored=0)
@@ -479,8 +479,6 @@ class PlannerLogic:
     """
 
     def __init__(self, delay_steps: int, period_s: float, fallback_action: float = 0.0) -> None:
-        import threading
-        from rthcp_core.action_buffer import ActionBuffer
         self.delay_steps = delay_steps
         self.stamps = StampTicks(period_s)
         self.episodes = EpisodeStarts(self.stamps)

@@ -132,7 +132,10 @@ def test_bridge_serial_end_to_end(graph, probe):
         emulator.stop()
     assert summary["serial_missed_ticks"] >= summary["serial_outage_missed_ticks"] >= 20
     # each State received is published once, except those still queued when the node stopped
-    assert summary["ticks"] + summary["serial_pending"] == summary["serial_states"], summary
+    # and those read before the first tick, while it waited for its subscriber
+    assert summary["ticks"] + summary["serial_pending"] + summary["states_dropped_waiting"] \
+        == summary["serial_states"], summary
+    assert summary["states_dropped_waiting"] > 0, summary
     assert summary["serial_states"] > 100 and summary["safety_tripped"] == "none", summary
     assert summary["serial_polled_reads"] > 0, summary   # config/bridge.yaml polls 1 ms
 
