@@ -71,6 +71,10 @@ class BridgeNode(Node):
             self.backend = SimBackend(env=make_env(self.run), seed=self._episode_seed(0))
         else:
             from rthcp_core.backends import SerialBackend
+            if extras["serial"].period_s != self.period_s:
+                # the device ticks at serial.period_s; everything downstream counts task ticks
+                raise ConfigError(f"serial.period_s = {extras['serial'].period_s!r}: must equal "
+                                  f"task.period_s ({self.period_s}), the control period")
             self.backend = SerialBackend(extras["serial"], self.safety_config.max_voltage_v)
         try:
             self.backend.open()

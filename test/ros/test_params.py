@@ -21,6 +21,13 @@ def test_invalid_parameter_exits_naming_it(graph, node, param, message):
     assert f"{node}: invalid parameter:" in proc.log() and message in proc.log(), proc.log()
 
 
+def test_a_serial_tick_other_than_the_control_period_is_refused(graph):
+    proc = graph.start("bridge", "backend:=serial", "serial.period_s:=0.01")
+    proc.popen.wait(timeout=120)
+    assert proc.popen.returncode == 2, proc.log()[-2000:]
+    assert "serial.period_s = 0.01: must equal task.period_s (0.02)" in proc.log(), proc.log()
+
+
 def test_descriptions_say_what_the_nodes_do():
     """--help shows these: the bridge raises every thread (common.set_realtime, as README's
     Priorities says), and a planner without a checkpoint plans with untrained networks
