@@ -280,10 +280,16 @@ class LearnerNode(Node):
     def close(self) -> None:
         self._stop.set()
         self._thread.join(timeout=60.0)
-        try:
-            self._maybe_checkpoint(force=True)   # a restart resumes from here
-        except Exception as err:  # noqa: BLE001 - report, do not hide the summary
-            self.get_logger().error(f"final checkpoint failed: {err}")
+        if self._thread.is_alive():
+            # still inside an update: a checkpoint now could catch the networks half-updated
+            self.get_logger().warning(
+                "the learner is still busy after 60 s: no final checkpoint, a restart "
+                f"resumes from the newest one (version {self.announced_version})")
+        else:
+            try:
+                self._maybe_checkpoint(force=True)   # a restart resumes from here
+            except Exception as err:  # noqa: BLE001 - report, do not hide the summary
+                self.get_logger().error(f"final checkpoint failed: {err}")
         print("SUMMARY " + json.dumps({"node": "learner", **self.values()}), flush=True)
 
 
