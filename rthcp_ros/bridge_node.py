@@ -105,6 +105,8 @@ class BridgeNode(Node):
         self._fresh_command = False
         self.read_timeouts = 0
         self.states_dropped_waiting = 0        # serial: read before the first tick, dropped
+        self._sim_stamp_ns: int | None = None  # sim: the newest state's stamp
+        self._period_ns = int(round(self.period_s * 1e9))
         self.tick_error = ""                   # why the tick thread died ("" = it did not)
         self.jitter = TickJitter(self.period_s)
         self.work_ms = Rolling()               # wake -> joint state published
@@ -242,10 +244,7 @@ class BridgeNode(Node):
     def _tick_once(self, timeout_s: float, wake_s: float | None,
                    slot_s: float | None = None) -> None:
         """One tick. Sim: ``wake_s`` is when the thread woke, ``slot_s`` the tick's slot in
-        the 50 Hz schedule (default: the wake), which stamps the state: the twin steps one
-        period per tick, and the executor and planner count ticks from stamps, so a thread
-        woken late must not look like a skipped tick. Only an overrun, which restarts the
-        schedule, leaves a gap in the stamps."""
+        the 50 Hz schedule (default: the wake); see ``_sim_stamp_ns``."""
         with self._lock:
             if self.phase == "reset" or (self._reset_requested and self.phase == "idle"):
                 self._begin_reset()
@@ -265,8 +264,8 @@ class BridgeNode(Node):
             stamp_ns = int(sample.stamp_s * 1e9) + self._ros_minus_monotonic_ns
             self.jitter.tick(sample.host_time_s)
         else:
-            stamp_ns = int((wake_s if slot_s is None else slot_s) * 1e9) \
-                + self._ros_minus_monotonic_ns
+            with self._lock:
+                stamp_ns = self._sim_stamp(wake_s if slot_s is None else slot_s)
         state = sample.state
         with self._lock:
             if self.params.backend == "sim":
@@ -310,6 +309,21 @@ class BridgeNode(Node):
                 self.params.diagnostics_period_s:   # now, with the next State ~dt away
             self._percentiles_at = sample.host_time_s
             self._percentiles = self.percentiles()
+
+    def _sim_stamp(self, slot_s: float) -> int:
+        """Lock held. The twin steps one period per tick whatever the wall clock did, and
+        the executor and planner count ticks from stamps: within an episode each sim state
+        is stamped one period after the previous one, so neither a late wake-up nor an
+        overrun looks like a skipped tick (the twin skipped nothing). Each episode's first
+        state is stamped with its slot again, so the stamps never fall behind the wall
+        clock by more than one episode's overruns."""
+        if self._sim_stamp_ns is None or self.phase == "start":
+            slot_ns = int(slot_s * 1e9) + self._ros_minus_monotonic_ns
+            previous = -self._period_ns if self._sim_stamp_ns is None else self._sim_stamp_ns
+            self._sim_stamp_ns = max(slot_ns, previous + self._period_ns)
+        else:
+            self._sim_stamp_ns += self._period_ns
+        return self._sim_stamp_ns
 
     def _begin_reset(self) -> None:
         """Lock held. Sim: the twin restarts at rest; robot: HomingRoutine first."""

@@ -127,16 +127,26 @@ def test_a_reset_call_while_homing_is_ignored_and_does_not_end_the_next_episode(
     assert bridge.phase == "episode" and bridge.episode_tick > 10
 
 
-def test_sim_states_are_stamped_with_their_slot_not_a_late_wake(bridge):
-    # the executor and planner count ticks from stamps: a thread woken 15 ms late made the
-    # next stamp 35 ms on, a skipped tick and a dropped action, though the twin stepped once
+def test_sim_states_are_one_period_apart_within_an_episode_whatever_the_wall_clock(bridge):
+    # the executor and planner count ticks from stamps: a thread woken 15 ms late, or an
+    # overrun that restarted the schedule, made a skipped tick and a dropped action (720 in
+    # a 15-minute demo), though the twin stepped once
     stamps = []
     bridge._publish_state = lambda stamp_ns, state, applied_v: stamps.append(stamp_ns)
-    slot0 = time.monotonic()
-    lateness_s = [0.0, 0.015, 0.001, 0.019, 0.0]
-    for k, late_s in enumerate(lateness_s):
-        bridge._tick_once(0.0, slot0 + 0.02 * k + late_s, slot0 + 0.02 * k)
-    assert np.allclose(np.diff(stamps), 20_000_000, atol=1)
+    slot0 = time.monotonic() + 0.1       # past the fixture's own ticks: a real re-base
+    slots = [0.0, 0.02, 0.04, 0.10, 0.12, 0.14]                 # an overrun after the third
+    lateness_s = [0.0, 0.015, 0.001, 0.0, 0.019, 0.0]
+    bridge.phase = "start"                                       # a new episode from slot 0
+    for slot, late_s in zip(slots, lateness_s):
+        bridge._tick_once(0.0, slot0 + slot + late_s, slot0 + slot)
+    assert np.all(np.diff(stamps) == 20_000_000)
+    # the next episode's first state is stamped with its slot again
+    bridge.phase = "start"
+    bridge._tick_once(0.0, slot0 + 0.16, slot0 + 0.16)
+    offset_ns = bridge._ros_minus_monotonic_ns
+    assert stamps[-1] == int((slot0 + 0.16) * 1e9) + offset_ns
+    assert stamps[0] == int(slot0 * 1e9) + offset_ns
+    assert stamps[-1] - stamps[-2] == 60_000_000    # the overrun's 40 ms come back here
 
 
 def test_a_device_streaming_while_the_bridge_waits_for_subscribers_is_drained(bridge):
