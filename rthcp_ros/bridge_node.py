@@ -11,7 +11,10 @@ at ERROR with the error (``tick_error``), and the node ends with exit status 1.
 
 Ticks: ``sim`` steps the twin from a dedicated thread on a wall-clock schedule
 (time.monotonic, sleep until the next period; rclpy timers jitter by milliseconds under
-load); ``serial`` is paced by the device's stream, and its joint states are stamped with
+load). Each sim state is stamped with its slot in that schedule; a thread that woke late
+runs the slots it missed at once, as a device ticks on while its host stalls, so the
+executor and planner, which count ticks from stamps, see one state per slot (only a
+stall beyond SIM_CATCH_UP_S restarts the schedule: ``schedule_restarts``). ``serial`` is paced by the device's stream, and its joint states are stamped with
 the device's measurement time mapped onto ROS time (backends.DeviceClock), not with the
 moment they happened to arrive. On a tick that keeps the voltage the device already holds,
 the joint state is published before that keep-alive write goes out; a changed voltage (a
@@ -48,6 +51,8 @@ from rthcp_ros import common
 
 SUMMARY = "bridge: the Furuta pendulum (twin or robot) behind SafetyLayer, 50 Hz joint states."
 RUN_SECTIONS = ["seed", "task", "physics", "twin"]
+#: sim: a tick thread this late runs the missed slots at once; later still, it starts over
+SIM_CATCH_UP_S = 1.0
 EXTRA_SECTIONS = {"safety": SafetyConfig, "serial": SerialConfig}
 
 
@@ -105,8 +110,7 @@ class BridgeNode(Node):
         self._fresh_command = False
         self.read_timeouts = 0
         self.states_dropped_waiting = 0        # serial: read before the first tick, dropped
-        self._sim_stamp_ns: int | None = None  # sim: the newest state's stamp
-        self._period_ns = int(round(self.period_s * 1e9))
+        self.schedule_restarts = 0             # sim: stalled past SIM_CATCH_UP_S
         self.tick_error = ""                   # why the tick thread died ("" = it did not)
         self.jitter = TickJitter(self.period_s)
         self.work_ms = Rolling()               # wake -> joint state published
@@ -219,8 +223,11 @@ class BridgeNode(Node):
                 if delay > 0:
                     time.sleep(delay)
                 wake = time.monotonic()
-                if wake - next_s > self.period_s:   # overrun: restart the schedule
+                # late: the slots missed run at once (the twin is the device, and a
+                # device ticks on while its host stalls); stalled too long: start over
+                if wake - next_s > SIM_CATCH_UP_S:
                     next_s = wake
+                    self.schedule_restarts += 1
                 slot_s = next_s
                 next_s += self.period_s
                 self.jitter.tick(wake)
@@ -244,7 +251,7 @@ class BridgeNode(Node):
     def _tick_once(self, timeout_s: float, wake_s: float | None,
                    slot_s: float | None = None) -> None:
         """One tick. Sim: ``wake_s`` is when the thread woke, ``slot_s`` the tick's slot in
-        the 50 Hz schedule (default: the wake); see ``_sim_stamp_ns``."""
+        the 50 Hz schedule (default: the wake), which stamps the state."""
         with self._lock:
             if self.phase == "reset" or (self._reset_requested and self.phase == "idle"):
                 self._begin_reset()
@@ -263,9 +270,9 @@ class BridgeNode(Node):
         if wake_s is None:   # serial: the device's clock, mapped onto ROS time
             stamp_ns = int(sample.stamp_s * 1e9) + self._ros_minus_monotonic_ns
             self.jitter.tick(sample.host_time_s)
-        else:
-            with self._lock:
-                stamp_ns = self._sim_stamp(wake_s if slot_s is None else slot_s)
+        else:   # sim: the tick's slot, when the twin "measured" (class doc)
+            stamp_ns = int((wake_s if slot_s is None else slot_s) * 1e9) \
+                + self._ros_minus_monotonic_ns
         state = sample.state
         with self._lock:
             if self.params.backend == "sim":
@@ -309,21 +316,6 @@ class BridgeNode(Node):
                 self.params.diagnostics_period_s:   # now, with the next State ~dt away
             self._percentiles_at = sample.host_time_s
             self._percentiles = self.percentiles()
-
-    def _sim_stamp(self, slot_s: float) -> int:
-        """Lock held. The twin steps one period per tick whatever the wall clock did, and
-        the executor and planner count ticks from stamps: within an episode each sim state
-        is stamped one period after the previous one, so neither a late wake-up nor an
-        overrun looks like a skipped tick (the twin skipped nothing). Each episode's first
-        state is stamped with its slot again, so the stamps never fall behind the wall
-        clock by more than one episode's overruns."""
-        if self._sim_stamp_ns is None or self.phase == "start":
-            slot_ns = int(slot_s * 1e9) + self._ros_minus_monotonic_ns
-            previous = -self._period_ns if self._sim_stamp_ns is None else self._sim_stamp_ns
-            self._sim_stamp_ns = max(slot_ns, previous + self._period_ns)
-        else:
-            self._sim_stamp_ns += self._period_ns
-        return self._sim_stamp_ns
 
     def _begin_reset(self) -> None:
         """Lock held. Sim: the twin restarts at rest; robot: HomingRoutine first."""
@@ -445,6 +437,7 @@ class BridgeNode(Node):
                   "stale_ticks": self.stale_ticks,
                   "read_timeouts": self.read_timeouts,
                   "states_dropped_waiting": self.states_dropped_waiting,
+                  "schedule_restarts": self.schedule_restarts,
                   "tick_error": self.tick_error or "none",
                   "safety_tripped": self.safety.tripped or "none"}
         for name, count in sorted(self.safety.trips.items()):

@@ -127,26 +127,38 @@ def test_a_reset_call_while_homing_is_ignored_and_does_not_end_the_next_episode(
     assert bridge.phase == "episode" and bridge.episode_tick > 10
 
 
-def test_sim_states_are_one_period_apart_within_an_episode_whatever_the_wall_clock(bridge):
-    # the executor and planner count ticks from stamps: a thread woken 15 ms late, or an
-    # overrun that restarted the schedule, made a skipped tick and a dropped action (720 in
-    # a 15-minute demo), though the twin stepped once
-    stamps = []
+def test_a_late_sim_tick_thread_catches_up_one_state_per_slot(bridge, monkeypatch):
+    # the executor and planner count ticks from stamps: stamped with the wake-up time, or
+    # with a schedule restarted after an overrun, a late thread made skipped ticks (720 and
+    # 1,673 dropped actions in a 15-minute demo on this stalling VM) though the twin had
+    # skipped nothing. Now the missed slots run at once, each stamped with its slot.
+    from rthcp_ros import bridge_node
+    stamps, wakes = [], []
     bridge._publish_state = lambda stamp_ns, state, applied_v: stamps.append(stamp_ns)
-    slot0 = time.monotonic() + 0.1       # past the fixture's own ticks: a real re-base
-    slots = [0.0, 0.02, 0.04, 0.10, 0.12, 0.14]                 # an overrun after the third
-    lateness_s = [0.0, 0.015, 0.001, 0.0, 0.019, 0.0]
-    bridge.phase = "start"                                       # a new episode from slot 0
-    for slot, late_s in zip(slots, lateness_s):
-        bridge._tick_once(0.0, slot0 + slot + late_s, slot0 + slot)
-    assert np.all(np.diff(stamps) == 20_000_000)
-    # the next episode's first state is stamped with its slot again
-    bridge.phase = "start"
-    bridge._tick_once(0.0, slot0 + 0.16, slot0 + 0.16)
-    offset_ns = bridge._ros_minus_monotonic_ns
-    assert stamps[-1] == int((slot0 + 0.16) * 1e9) + offset_ns
-    assert stamps[0] == int(slot0 * 1e9) + offset_ns
-    assert stamps[-1] - stamps[-2] == 60_000_000    # the overrun's 40 ms come back here
+    clock = {"now": 100.0}
+    stall_at = {3: 0.095, 8: 1.5}                 # a 95 ms stall, then one past catch-up
+    monkeypatch.setattr(bridge_node.time, "monotonic", lambda: clock["now"])
+
+    def sleep(duration_s):
+        clock["now"] += duration_s + stall_at.pop(len(stamps), 0.0)
+
+    monkeypatch.setattr(bridge_node.time, "sleep", sleep)
+    tick_once = bridge._tick_once
+
+    def counted(timeout_s, wake_s, slot_s=None):
+        wakes.append(wake_s)
+        tick_once(timeout_s, wake_s, slot_s)
+        if len(stamps) == 14:
+            bridge._stop.set()
+
+    monkeypatch.setattr(bridge, "_tick_once", counted)
+    bridge._stop.clear()
+    bridge._run_ticks()
+    steps = np.round(np.diff(stamps) / 20_000_000).astype(int).tolist()
+    assert steps[:7] == [1] * 7                   # the 95 ms stall: caught up, slot by slot
+    assert min(np.diff(wakes[:8])) < 0.001        # ... the missed slots ran at once
+    assert steps[7] > 50 and steps[8:] == [1] * 5  # 1.5 s: the schedule started over
+    assert bridge.schedule_restarts == 1
 
 
 def test_a_device_streaming_while_the_bridge_waits_for_subscribers_is_drained(bridge):
