@@ -317,6 +317,8 @@ class ExecutorLogic:
         self.delay_ticks = 0           # d: offset of the newest accepted plan's first point
         self._hold_until = 0           # ticks before this start an episode: fallback, no gap
         self.stale_plans = 0           # decided before the running episode's start
+        self.early_plans = 0           # came before their state: held for it
+        self._early: deque = deque(maxlen=8)   # (stamp_ns, checked plan) held
         self.gaps = 0
         self.max_consecutive_gaps = 0
         self._consecutive = 0
@@ -332,6 +334,8 @@ class ExecutorLogic:
         action, from_plan = self.buffer.pop(tick)
         self.tick = tick
         self.states += 1
+        if self._early:
+            self._file_early(stamp_ns, tick)
         if from_plan:
             self._consecutive = 0
             self.armed = True
@@ -343,8 +347,10 @@ class ExecutorLogic:
 
     def on_plan(self, stamp_ns: int, times_from_start_s: Sequence[float],
                 efforts: Sequence[Sequence[float]]):
-        """Check and buffer a plan; returns the buffer's SubmitResult, or raises InvalidInput
-        (counted in ``refused_plans`` / ``unmatched_plans``) when it cannot be used."""
+        """Check and buffer a plan; returns the buffer's SubmitResult, None when the plan
+        came before the state it was planned from (held for it, ``early_plans``), or raises
+        InvalidInput (counted in ``refused_plans`` / ``unmatched_plans``) when it cannot be
+        used."""
         try:
             plan = check_plan(times_from_start_s, efforts, self.period_s, self.max_voltage_v,
                               self.out_of_bounds)
@@ -353,8 +359,20 @@ class ExecutorLogic:
             raise
         decided = self.stamps.tick_of(stamp_ns)
         if decided is None:
+            newest = self.stamps.newest
+            if newest is None or stamp_ns > newest[0] + self.stamps.tolerance_ns:
+                # planned from a state this node has not seen yet (another topic, another
+                # path through DDS): filed when that state comes (``on_state``)
+                if len(self._early) == self._early.maxlen:
+                    self.unmatched_plans += 1          # the oldest held one goes
+                self._early.append((stamp_ns, plan))
+                self.early_plans += 1
+                return None
             self.unmatched_plans += 1
             raise InvalidInput(f"plan stamped {stamp_ns} ns matches no recent joint state")
+        return self._file(decided, plan)
+
+    def _file(self, decided: int, plan) -> SubmitResult:
         start = self.episodes.start_tick
         if start is not None and decided < start:   # planned in the previous episode
             self.stale_plans += 1
@@ -366,6 +384,19 @@ class ExecutorLogic:
         if result.accepted:
             self.delay_ticks = plan.offset_ticks
         return result
+
+    def _file_early(self, stamp_ns: int, tick: int) -> None:
+        """File the held plans planned from this state; drop those whose state never came."""
+        tolerance = self.stamps.tolerance_ns
+        waiting = deque(maxlen=self._early.maxlen)
+        for plan_ns, plan in self._early:
+            if abs(plan_ns - stamp_ns) <= tolerance:
+                self._file(tick, plan)
+            elif plan_ns < stamp_ns:                # its state was skipped (an outage)
+                self.unmatched_plans += 1
+            else:
+                waiting.append((plan_ns, plan))
+        self._early = waiting
 
     def on_episode(self, event: Any) -> bool:
         """An ``rthcp_core.bag.EpisodeEvent``; False when it was a duplicate or older."""
@@ -401,6 +432,7 @@ class ExecutorLogic:
                 "plans_superseded": stats.superseded_plans,
                 "plans_ignored": stats.ignored_plans, "plans_refused": self.refused_plans,
                 "plans_unmatched": self.unmatched_plans, "plans_stale": self.stale_plans,
+                "plans_early": self.early_plans,
                 "efforts_clamped": self.clamped_efforts,
                 # arrived for a past tick, or queued for a tick no state came for (skipped)
                 "actions_dropped_past": stats.dropped_past_actions + stats.expired_actions}

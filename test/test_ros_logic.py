@@ -170,7 +170,7 @@ def test_executor_refuses_bad_and_unmatched_plans_and_counts_them():
     logic = ExecutorLogic(DT, 4.0)
     logic.on_state(T0)
     with pytest.raises(InvalidInput, match="matches no recent joint state"):
-        _plan(logic, 7, 1, [0.1])
+        _plan(logic, -7, 1, [0.1])                  # older than every state it knows
     with pytest.raises(InvalidInput, match="not increasing"):
         logic.on_plan(T0, [0.04, 0.02], [[1.0], [1.0]])
     logic.on_plan(T0, [0.02, 0.04], [[5.0], [1.0]])
@@ -178,6 +178,23 @@ def test_executor_refuses_bad_and_unmatched_plans_and_counts_them():
     assert (c["plans_unmatched"], c["plans_refused"], c["efforts_clamped"]) == (1, 1, 1)
     with pytest.raises(InvalidInput, match="fallback_voltage_v"):
         ExecutorLogic(DT, 4.0, fallback_voltage_v=5.0)
+
+
+def test_a_plan_that_comes_before_its_state_is_held_for_it():
+    # the plan and the joint state travel on different topics: with d = 1 and a fast
+    # planner the plan can overtake the state it was planned from, and was refused
+    logic = ExecutorLogic(DT, 4.0)
+    for k in range(3):
+        logic.on_state(T0 + k * DT_NS)
+    assert _plan(logic, 3, 1, [0.25, 0.5]) is None          # state 3 not seen yet
+    assert logic.on_state(T0 + 3 * DT_NS) == (0.0, False)   # tick 3: the plan starts at 4
+    assert logic.on_state(T0 + 4 * DT_NS) == (1.0, True)
+    assert logic.on_state(T0 + 5 * DT_NS) == (2.0, True)
+    # one whose state never comes (skipped by an outage) is dropped as unmatched
+    assert _plan(logic, 7, 1, [0.25]) is None
+    logic.on_state(T0 + 9 * DT_NS)
+    c = logic.counters()
+    assert c["plans_early"] == 2 and c["plans_unmatched"] == 1 and c["plans_accepted"] == 1
 
 
 def test_decision_schedule_every_d_and_late_when_busy():
