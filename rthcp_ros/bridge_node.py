@@ -12,9 +12,10 @@ at ERROR with the error (``tick_error``), and the node ends with exit status 1.
 Ticks: ``sim`` steps the twin from a dedicated thread on a wall-clock schedule
 (time.monotonic, sleep until the next period; rclpy timers jitter by milliseconds under
 load). Each sim state is stamped with its slot in that schedule; a thread that woke late
-runs the slots it missed at once, as a device ticks on while its host stalls, so the
-executor and planner, which count ticks from stamps, see one state per slot (only a
-stall beyond SIM_CATCH_UP_S restarts the schedule: ``schedule_restarts``). ``serial`` is paced by the device's stream, and its joint states are stamped with
+runs the slots it missed at once, so the executor and planner, which count ticks from
+stamps, see one state per slot. A stall beyond SIM_CATCH_UP_S restarts the schedule
+instead (``schedule_restarts``): the twin waits, and the stamps show the ticks skipped.
+``serial`` is paced by the device's stream, and its joint states are stamped with
 the device's measurement time mapped onto ROS time (backends.DeviceClock), not with the
 moment they happened to arrive. On a tick that keeps the voltage the device already holds,
 the joint state is published before that keep-alive write goes out; a changed voltage (a
@@ -51,8 +52,9 @@ from rthcp_ros import common
 
 SUMMARY = "bridge: the Furuta pendulum (twin or robot) behind SafetyLayer, 50 Hz joint states."
 RUN_SECTIONS = ["seed", "task", "physics", "twin"]
-#: sim: a tick thread this late runs the missed slots at once; later still, it starts over
-SIM_CATCH_UP_S = 1.0
+#: sim: a tick thread up to this late runs the missed slots at once (a short burst the
+#: executor and planner absorb); later, the schedule starts over and the twin waits
+SIM_CATCH_UP_S = 0.1
 EXTRA_SECTIONS = {"safety": SafetyConfig, "serial": SerialConfig}
 
 
@@ -209,7 +211,10 @@ class BridgeNode(Node):
             until_s = None
             while not self._stop.is_set():
                 if until_s is None and self.state_pub.get_subscription_count() >= wanted:
-                    until_s = time.monotonic() + 0.5   # discovery is mutual: let them match
+                    # discovery is mutual, and the subscribers' own topics (a planner's
+                    # plans to the recorder) match meanwhile: 0.5 s lost the first plans
+                    # of a run to the recorder on a slow VM
+                    until_s = time.monotonic() + 1.0
                 if until_s is not None and time.monotonic() >= until_s:
                     break
                 self._idle_wait(0.05)
@@ -223,8 +228,7 @@ class BridgeNode(Node):
                 if delay > 0:
                     time.sleep(delay)
                 wake = time.monotonic()
-                # late: the slots missed run at once (the twin is the device, and a
-                # device ticks on while its host stalls); stalled too long: start over
+                # a little late: the slots missed run at once; stalled: start over
                 if wake - next_s > SIM_CATCH_UP_S:
                     next_s = wake
                     self.schedule_restarts += 1

@@ -136,7 +136,7 @@ def test_a_late_sim_tick_thread_catches_up_one_state_per_slot(bridge, monkeypatc
     stamps, wakes = [], []
     bridge._publish_state = lambda stamp_ns, state, applied_v: stamps.append(stamp_ns)
     clock = {"now": 100.0}
-    stall_at = {3: 0.095, 8: 1.5}                 # a 95 ms stall, then one past catch-up
+    stall_at = {3: 0.065, 8: 0.3}                 # a 65 ms stall, then one past catch-up
     monkeypatch.setattr(bridge_node.time, "monotonic", lambda: clock["now"])
 
     def sleep(duration_s):
@@ -155,9 +155,9 @@ def test_a_late_sim_tick_thread_catches_up_one_state_per_slot(bridge, monkeypatc
     bridge._stop.clear()
     bridge._run_ticks()
     steps = np.round(np.diff(stamps) / 20_000_000).astype(int).tolist()
-    assert steps[:7] == [1] * 7                   # the 95 ms stall: caught up, slot by slot
+    assert steps[:7] == [1] * 7                   # the 65 ms stall: caught up, slot by slot
     assert min(np.diff(wakes[:8])) < 0.001        # ... the missed slots ran at once
-    assert steps[7] > 50 and steps[8:] == [1] * 5  # 1.5 s: the schedule started over
+    assert steps[7] >= 15 and steps[8:] == [1] * 5  # 0.3 s: the schedule started over
     assert bridge.schedule_restarts == 1
 
 
