@@ -271,12 +271,12 @@ class BridgeNode(Node):
         if sample is None:
             self.read_timeouts += 1
             return
-        if wake_s is None:   # serial: the device's clock, mapped onto ROS time
-            stamp_ns = int(sample.stamp_s * 1e9) + self._ros_minus_monotonic_ns
+        if wake_s is None:   # serial: the device's clock, mapped onto host time
+            measured_s = sample.stamp_s
             self.jitter.tick(sample.host_time_s)
-        else:   # sim: the tick's slot, when the twin "measured" (class doc)
-            stamp_ns = int((wake_s if slot_s is None else slot_s) * 1e9) \
-                + self._ros_minus_monotonic_ns
+        else:   # sim: the tick's slot, when the twin "measured" (module doc)
+            measured_s = wake_s if slot_s is None else slot_s
+        stamp_ns = int(measured_s * 1e9) + self._ros_minus_monotonic_ns   # onto ROS time
         state = sample.state
         with self._lock:
             if self.params.backend == "sim":

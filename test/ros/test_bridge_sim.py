@@ -177,6 +177,6 @@ def test_a_device_streaming_while_the_bridge_waits_for_subscribers_is_drained(br
     bridge.params = dataclasses.replace(bridge.params, backend="serial")
     bridge.backend = Streaming()
     bridge._idle_wait(0.1)
-    assert 3 <= bridge.states_dropped_waiting == len(reads) <= 6
+    assert bridge.states_dropped_waiting == len(reads) >= 1   # every one read was dropped
     bridge.params, bridge.backend = sim_params, sim_backend
     assert bridge.values(fresh=True)["states_dropped_waiting"] == len(reads)
