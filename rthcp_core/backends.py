@@ -537,11 +537,15 @@ class SerialBackend:
             self._outage_started = now
             self.outage_cause = self.last_error
             self.counters["outages"] += 1
+        # A vanished port fails the command thread's write and the read loop's select
+        # alike: the second report is the same loss, not a failed reconnect attempt.
+        already_waiting = self.phase == "disconnected" and now < self._next_attempt
         self._release()
         self.phase = "disconnected"
         self._fresh = True
-        self._next_attempt = now + self._backoff_s
-        self._backoff_s = min(2.0 * self._backoff_s, self.config.reconnect_backoff_max_s)
+        if not already_waiting:
+            self._next_attempt = now + self._backoff_s
+            self._backoff_s = min(2.0 * self._backoff_s, self.config.reconnect_backoff_max_s)
 
     def _end_outage(self, now: float) -> None:
         if self._outage_started is not None:

@@ -501,3 +501,21 @@ def test_a_device_clock_slower_than_the_drift_allowance_falls_behind_unless_conf
     assert SerialBackend(SerialConfig(clock_drift_ppm=5000.0))._clock.drift == 5e-3
     with pytest.raises(ValueError, match="clock_drift_ppm = 30000.0"):
         SerialConfig(clock_drift_ppm=30000.0)
+
+
+def test_one_lost_port_reported_by_both_threads_backs_off_once():
+    """The command thread's write and the read loop's select both fail when the USB port
+    vanishes; the second report must not double the backoff again (or push the reconnect
+    further out), while a failed reconnect attempt still does."""
+    backend, _ = _scripted_backend([ScriptedPort(_states(range(3)))],
+                                   reconnect_backoff_s=0.5, reconnect_backoff_max_s=8.0)
+    with backend:
+        _read_n(backend, 3)
+        now = time.monotonic()
+        backend._outage(OSError(5, "write failed"), now)
+        first_attempt = backend._next_attempt
+        backend._outage(OSError(5, "select failed"), now + 0.01)       # the same loss
+        assert backend._next_attempt == first_attempt == now + 0.5
+        assert backend.diagnostics()["outages"] == 1
+        backend._outage(OSError(2, "no such port"), first_attempt)     # the retry failed
+        assert backend._next_attempt == pytest.approx(first_attempt + 1.0)
