@@ -7,7 +7,9 @@ loaded, with the field and the value named.
 from __future__ import annotations
 
 import dataclasses
+import functools
 import math
+import numbers
 import typing
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -25,18 +27,37 @@ def _require(ok: bool, name: str, value: Any, rule: str) -> None:
         raise ConfigError(f"{name} = {value!r}: {rule}")
 
 
-def _positive(obj: Any, *names: str) -> None:
-    for name in names:
-        value = getattr(obj, name)
-        _require(isinstance(value, (int, float)) and math.isfinite(value) and value > 0,
-                 f"{type(obj).__name__}.{name}", value, "must be a finite number > 0")
+@functools.lru_cache(maxsize=None)
+def _int_fields(cls: type) -> frozenset[str]:
+    """The fields of dataclass ``cls`` annotated ``int``."""
+    return frozenset(name for name, hint in typing.get_type_hints(cls).items() if hint is int)
 
 
-def _non_negative(obj: Any, *names: str) -> None:
+def _check_numbers(obj: Any, names: tuple[str, ...], bound: str, prefix: str | None) -> None:
+    """Each named field a finite number above (``bound`` "> 0") or at least (">= 0") zero;
+    an ``int`` field an integer (a config built in code, not from YAML, could pass 2.5 and
+    fail later in range()). bool is no number here. ``prefix`` None names the field
+    ``Class.field``; a node parameter passes "" (its ROS name is the bare field name)."""
+    ints = _int_fields(type(obj))
     for name in names:
         value = getattr(obj, name)
-        _require(isinstance(value, (int, float)) and math.isfinite(value) and value >= 0,
-                 f"{type(obj).__name__}.{name}", value, "must be a finite number >= 0")
+        where = f"{type(obj).__name__}.{name}" if prefix is None else prefix + name
+        if name in ints:
+            _require(isinstance(value, numbers.Integral) and not isinstance(value, bool)
+                     and (value > 0 if bound == "> 0" else value >= 0), where, value,
+                     f"must be an integer {bound}")
+            continue
+        _require(isinstance(value, numbers.Real) and not isinstance(value, bool)
+                 and math.isfinite(value) and (value > 0 if bound == "> 0" else value >= 0),
+                 where, value, f"must be a finite number {bound}")
+
+
+def _positive(obj: Any, *names: str, prefix: str | None = None) -> None:
+    _check_numbers(obj, names, "> 0", prefix)
+
+
+def _non_negative(obj: Any, *names: str, prefix: str | None = None) -> None:
+    _check_numbers(obj, names, ">= 0", prefix)
 
 
 @dataclass
@@ -136,11 +157,11 @@ class ModelConfig:
     """Dynamics model: analytic prior + residual MLP ("hybrid"), or a pure MLP ("mlp")."""
 
     kind: str = "hybrid"                 # "hybrid" | "mlp"
-    hidden_units: int = 16
-    hidden_layers: int = 4
+    hidden_units: int = 16               # width of each hidden layer of the MLP
+    hidden_layers: int = 4               # hidden layers of the MLP (the paper's: 4 of 16)
     prior_substeps: int = 1              # RK4 steps of the prior per control period
-    learning_rate: float = 1e-3
-    batch_size: int = 256
+    learning_rate: float = 1e-3          # Adam step size of the model fit
+    batch_size: int = 256                # training windows per model gradient step
     fit_epochs: int = 30                 # passes over the real data per refit (capped below)
     max_fit_steps: int = 2000            # gradient steps per refit, at most
     rollout_steps: int = 3               # multi-step loss horizon during fitting
@@ -159,18 +180,18 @@ class ModelConfig:
 class TD3Config:
     """TD3 actor-critic (Fujimoto et al.), the paper's settings."""
 
-    hidden_sizes: list[int] = field(default_factory=lambda: [400, 300])
-    actor_lr: float = 1e-3
-    critic_lr: float = 1e-3
-    gamma: float = 0.99
-    tau: float = 0.005
-    policy_noise: float = 0.2
-    noise_clip: float = 0.5
-    policy_delay: int = 2
-    batch_size: int = 256
-    exploration_noise_start: float = 0.5
-    exploration_noise_end: float = 0.1
-    exploration_decay_steps: int = 15000
+    hidden_sizes: list[int] = field(default_factory=lambda: [400, 300])  # hidden layer widths
+    actor_lr: float = 1e-3               # Adam step size of the actor
+    critic_lr: float = 1e-3              # Adam step size of the two critics
+    gamma: float = 0.99                  # discount per control period
+    tau: float = 0.005                   # Polyak rate of the target networks, per actor update
+    policy_noise: float = 0.2            # std of the target-policy smoothing noise (normalised)
+    noise_clip: float = 0.5              # that smoothing noise is clipped to +-this
+    policy_delay: int = 2                # critic updates per actor and target update
+    batch_size: int = 256                # transitions per TD3 update
+    exploration_noise_start: float = 0.5  # std of the exploration noise at step 0 (normalised)
+    exploration_noise_end: float = 0.1   # ... its std once decayed (linearly)
+    exploration_decay_steps: int = 15000  # ... over this many environment steps
 
     def __post_init__(self) -> None:
         _require(len(self.hidden_sizes) >= 1 and all(isinstance(h, int) and h > 0
@@ -195,7 +216,7 @@ class PlannerConfig:
     elites: int = 50                 # best sequences refitting the sampling distribution
     temperature: float = 0.5         # softmax weight of elites by return
     init_std: float = 0.5            # sampling std of the first iteration (normalised action)
-    min_std: float = 0.05
+    min_std: float = 0.05            # floor of the sampling std refitted from the elites
     policy_noise_std: float = 0.1    # noise on pi's actions in its share of the population
     gamma: float = 0.99              # discount, and gamma^H on the terminal min(Q1, Q2)
     warm_start: bool = True          # start from the previous plan's mean, shifted
@@ -230,7 +251,7 @@ class ScheduleConfig:
     model_fit_first: int = 500           # first refit once this many transitions exist
     imagination_every: int = 1000        # refine pi on imagined rollouts every this many steps
     imagination_rollouts: int = 256      # start states drawn from real data
-    imagination_horizon: int = 10
+    imagination_horizon: int = 10        # model steps of each imagined rollout
     imagination_updates: int = 500       # TD3 updates on imagined data per refinement
     eval_every: int = 2500               # headless only (ROS: ignored): evaluate every N steps
     eval_episodes: int = 5               # headless only (ROS: ignored): episodes per evaluation
@@ -293,14 +314,14 @@ class SafetyConfig:
 class SerialConfig:
     """The serial link to the pendulum's microcontroller (README, "Serial protocol")."""
 
-    port: str = "/dev/ttyACM0"
+    port: str = "/dev/ttyACM0"               # serial device of the microcontroller
     baud: int = 115200                       # ignored by USB CDC; 1 kHz needs >= 460800
     write_timeout_s: float = 0.05            # a blocked write counts as the port failing
     handshake_timeout_s: float = 1.0         # Hello and Config must be answered within this
     stall_timeout_s: float = 0.5             # no valid frame for this long is an outage
     stall_reopen_s: float = 2.0              # silent this long (no I/O error): reopen the port
     reconnect_backoff_s: float = 0.05        # first retry after an outage, doubled per failure
-    reconnect_backoff_max_s: float = 1.0
+    reconnect_backoff_max_s: float = 1.0     # the doubling stops at this retry interval
     counts_per_rev: int = 2048               # both encoders
     rotor_sign: int = 1                      # +1 / -1: counts -> theta
     pendulum_sign: int = 1                   # +1 / -1: counts -> alpha
@@ -330,6 +351,9 @@ class SerialConfig:
                      getattr(self, name), "must be 1 or -1")
         _require(self.stall_reopen_s >= self.stall_timeout_s, "SerialConfig.stall_reopen_s",
                  self.stall_reopen_s, f"must be >= stall_timeout_s ({self.stall_timeout_s})")
+        _require(self.reconnect_backoff_max_s >= self.reconnect_backoff_s,
+                 "SerialConfig.reconnect_backoff_max_s", self.reconnect_backoff_max_s,
+                 f"must be >= reconnect_backoff_s ({self.reconnect_backoff_s}), the first retry")
         _require(self.counts_per_rev < 2 ** 32, "SerialConfig.counts_per_rev",
                  self.counts_per_rev, "must fit in 32 bits")
         _require(10 <= self.watchdog_ms <= 10000, "SerialConfig.watchdog_ms",
@@ -341,10 +365,10 @@ class RunConfig:
     """One training run: algorithm, delay handling and every section above."""
 
     algorithm: str = "rthcp"             # "rthcp" | "td3"
-    seed: int = 0
+    seed: int = 0                        # base seed: network init, sampling, twin episodes
     delay_steps: int = 0                 # d = H_e; 0 = calibrate (H_e,min from measured T_i)
     inference_jitter: bool = False       # draw each T_i from the measured distribution
-    torch_threads: int = 1
+    torch_threads: int = 1               # torch intra-op threads (planning: planner.threads)
     task: TaskConfig = field(default_factory=TaskConfig)
     physics: FurutaParams = field(default_factory=FurutaParams)
     twin: TwinConfig = field(default_factory=TwinConfig)

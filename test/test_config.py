@@ -1,10 +1,11 @@
 """Configs: YAML loading, unknown keys and invalid values refused with field and value named."""
 from pathlib import Path
 
+import numpy as np
 import pytest
 
-from rthcp_core.config import (ConfigError, PlannerConfig, RunConfig, TaskConfig, TwinConfig,
-                               from_dict, load_config, to_dict)
+from rthcp_core.config import (ConfigError, PlannerConfig, RunConfig, SerialConfig, TaskConfig,
+                               TwinConfig, from_dict, load_config, to_dict)
 
 CONFIG_DIR = Path(__file__).resolve().parents[1] / "config"
 
@@ -71,3 +72,32 @@ def test_shipped_training_config_lists_every_default():
 
 def test_ints_are_accepted_for_floats():
     assert from_dict(TaskConfig, {"max_voltage_v": 4}).max_voltage_v == 4.0
+
+
+@pytest.mark.parametrize("build, message", [
+    # built in code, not from YAML: range(2.5) would fail deep inside the twin instead
+    (lambda: TwinConfig(substeps=2.5), "TwinConfig.substeps = 2.5: must be an integer > 0"),
+    (lambda: TwinConfig(substeps=2.0), "TwinConfig.substeps = 2.0: must be an integer > 0"),
+    (lambda: RunConfig(seed=1.5), "RunConfig.seed = 1.5: must be an integer >= 0"),
+    (lambda: TwinConfig(encoder_counts=True), "TwinConfig.encoder_counts = True: must be an "
+                                              "integer >= 0"),
+    (lambda: TaskConfig(period_s=True), "TaskConfig.period_s = True: must be a finite number"),
+    (lambda: SerialConfig(reconnect_backoff_s=1.0, reconnect_backoff_max_s=0.1),
+     "SerialConfig.reconnect_backoff_max_s = 0.1: must be >= reconnect_backoff_s (1.0)"),
+])
+def test_configs_built_in_code_are_checked_like_loaded_ones(build, message):
+    with pytest.raises(ConfigError) as info:
+        build()
+    assert message in str(info.value)
+
+
+def test_int_fields_take_any_integer_and_the_yaml_messages_stay():
+    assert TwinConfig(substeps=np.int64(3)).substeps == 3
+    assert SerialConfig(reconnect_backoff_s=0.5, reconnect_backoff_max_s=0.5)
+    # from_dict refuses a float or a bool for an int before the dataclass's own check
+    with pytest.raises(ConfigError, match=r"RunConfig.twin.substeps = 2.5: must be an integer$"):
+        from_dict(RunConfig, {"twin": {"substeps": 2.5}})
+    with pytest.raises(ConfigError, match=r"RunConfig.seed = True: must be an integer$"):
+        from_dict(RunConfig, {"seed": True})
+    with pytest.raises(ConfigError, match=r"RunConfig.task.period_s = True: must be a number$"):
+        from_dict(RunConfig, {"task": {"period_s": True}})
