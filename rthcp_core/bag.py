@@ -30,6 +30,7 @@ from mcap.records import Channel, Chunk, Message
 from mcap.stream_reader import StreamReader, breakup_chunk
 from mcap.writer import CompressionType, Writer
 
+from rthcp_core import topics
 from rthcp_core.validation import InvalidInput
 
 ROS_DISTRO = "jazzy"
@@ -41,9 +42,9 @@ SCHEMA_ENCODING = "ros2msg"
 MCAP_PROFILE = "ros2"
 LIBRARY = "rthcp_core.bag (mcap-python)"
 
-EPISODE_TOPIC = "/rthcp/episode"
-EPISODE_TYPE = "std_msgs/msg/String"
-JOINT_STATE_TYPE = "sensor_msgs/msg/JointState"
+EPISODE_TOPIC = topics.EPISODE
+EPISODE_TYPE = topics.EPISODE_TYPE
+JOINT_STATE_TYPE = topics.JOINT_STATE_TYPE
 
 # What rmw reports for "no limit" (RMW_DURATION_INFINITE); real Jazzy bags carry these.
 INFINITE_DURATION = {"sec": 9223372036, "nsec": 854775807}

@@ -13,8 +13,8 @@ reaches it without a DDS graph:
 * ``ExecutorLogic`` / ``PlannerLogic`` are the executor and the planner's bookkeeping;
 * ``TransitionBuilder`` cuts recorded joint states into transitions at the episode records, so no
   transition is ever stitched across a reset;
-* the node parameter dataclasses and ``flatten`` / ``describe_fields`` back the parameter
-  declaration of every node (descriptions are the field comments of the dataclasses).
+* the node parameter dataclasses and ``parameter_table`` / ``describe_fields`` back the
+  parameter declaration and ``--help`` of every node (descriptions are the field comments).
 """
 from __future__ import annotations
 
@@ -22,6 +22,7 @@ import dataclasses
 import inspect
 import io
 import math
+import textwrap
 import threading
 import tokenize
 import typing
@@ -33,7 +34,8 @@ import numpy as np
 
 from rthcp_core import task as task_fn
 from rthcp_core.action_buffer import ActionBuffer, SubmitResult
-from rthcp_core.config import ConfigError, TaskConfig, _require
+from rthcp_core.config import ConfigError, TaskConfig, _positive, _require
+from rthcp_core.topics import MESSAGE_TYPES
 from rthcp_core.validation import InvalidInput
 
 JOINT_NAMES = ("rotor", "pendulum")
@@ -68,6 +70,29 @@ def _field_array(field_name: str, values: Any, count: int, allow_empty: bool) ->
     return array
 
 
+def _safety_bounds() -> dict[str, float]:
+    from rthcp_core.config import SafetyConfig
+    safety = SafetyConfig()
+    return {"rotor velocity": 10 * safety.rotor_velocity_limit_rad_s,
+            "pendulum velocity": 10 * safety.pendulum_velocity_limit_rad_s,
+            "rotor effort": 10 * safety.max_voltage_v}
+
+
+#: |value| beyond these is no measurement of this pendulum: 10x the bridge's trip limits
+#: (SafetyConfig: 30 and 50 rad/s, 4 V) and a thousand turns of either angle (unwrapped).
+#: A corrupt or foreign message that passes as finite float64 (1e20 or 1e39 rad/s) is
+#: refused here, one sample, instead of turning the float32 model fit NaN or inf later.
+JOINT_STATE_BOUNDS = {"rotor position": 2000 * math.pi, "pendulum position": 2000 * math.pi,
+                      **_safety_bounds()}
+
+
+def _require_bounded(field_name: str, joint: str, value: float) -> None:
+    bound = JOINT_STATE_BOUNDS.get(f"{joint} {field_name}")
+    if bound is not None and abs(value) > bound:
+        raise InvalidInput(f"JointState.{field_name} of {joint!r} = {value!r}: beyond "
+                           f"+-{bound:g}, no measurement of this pendulum")
+
+
 def joint_state_sample(stamp_ns: int, names: Sequence[str], position: Any, velocity: Any,
                        effort: Any = ()) -> JointSample:
     """Validate a JointState's fields; names may come in any order, but exactly rotor, pendulum.
@@ -86,6 +111,11 @@ def joint_state_sample(stamp_ns: int, names: Sequence[str], position: Any, veloc
     order = [names.index(n) for n in JOINT_NAMES]
     state = np.array([pos[order[0]], pos[order[1]], vel[order[0]], vel[order[1]]])
     voltage = float(eff[order[0]]) if eff.size else None
+    for joint, i in zip(JOINT_NAMES, order):
+        _require_bounded("position", joint, float(pos[i]))
+        _require_bounded("velocity", joint, float(vel[i]))
+    if voltage is not None:
+        _require_bounded("effort", "rotor", voltage)
     return JointSample(int(stamp_ns), state, voltage)
 
 
@@ -314,7 +344,7 @@ class ExecutorLogic:
         self.tick = -1                 # last tick popped
         self.states = 0                # joint states played (= commands sent)
         self.armed = False             # a planned action has played
-        self.delay_ticks = 0           # d: offset of the newest accepted plan's first point
+        self.delay_steps = 0           # d: offset of the newest accepted plan's first point
         self._hold_until = 0           # ticks before this start an episode: fallback, no gap
         self.stale_plans = 0           # decided before the running episode's start
         self.early_plans = 0           # came before their state: held for it
@@ -382,7 +412,7 @@ class ExecutorLogic:
         result = self.buffer.submit(decided, decided + plan.offset_ticks, plan.actions,
                                     current_tick=self.tick + 1)
         if result.accepted:
-            self.delay_ticks = plan.offset_ticks
+            self.delay_steps = plan.offset_ticks
         return result
 
     def _file_early(self, stamp_ns: int, tick: int) -> None:
@@ -411,7 +441,7 @@ class ExecutorLogic:
         next one covers); the d ticks from the episode's first decision on play the
         fallback, no gaps, as in the runner, where no plan can reach them either."""
         self.buffer.reset(clear_stats=False)
-        self._hold_until = first_decision + self.delay_ticks
+        self._hold_until = first_decision + self.delay_steps
         self._consecutive = 0
 
     @property
@@ -580,20 +610,15 @@ class Rolling:
 
     def __init__(self, window: int = 20000) -> None:
         self._values: deque[float] = deque(maxlen=window)
-        self.count = 0
 
     def add(self, value: float) -> None:
         self._values.append(float(value))
-        self.count += 1
 
     def percentile(self, q: float) -> float:
         return float(np.percentile(self._values, q)) if self._values else math.nan
 
     def max(self) -> float:
         return max(self._values) if self._values else math.nan
-
-    def values(self) -> list[float]:
-        return list(self._values)
 
 
 class TickJitter:
@@ -611,10 +636,6 @@ class TickJitter:
             self.deviation_s.add(abs(period - self.period_s))
             self.overruns += period > 2.0 * self.period_s
         self._last = now_s
-
-    def reset_phase(self) -> None:
-        """Forget the last tick (after a deliberate pause, e.g. homing)."""
-        self._last = None
 
 
 def format_value(value: Any) -> str:
@@ -679,18 +700,29 @@ class TransitionBuilder:
     shows no more will come. One whose end never comes (a bridge stopped without it, then
     restarted, numbering from 0 again) is closed, truncated, by the next start record once a
     state at or after that start shows it is over, so no episode ever spans two bridge runs.
-    Transitions join consecutive ticks only (a stamp gap over 1.5 dt breaks the chain), take
-    the action from the next state's effort (the voltage really applied in between), and are
-    never made across an episode boundary; states outside every episode (homing) are
-    dropped. An episode without a single transition (a recorder started late gets the
+    Transitions join consecutive ticks only (stamps one period apart, within a quarter
+    period; a longer gap breaks the chain), take the action from the next state's effort
+    (the voltage really applied in between), and are never made across an episode boundary;
+    states outside every episode (homing) are dropped. States off the dt grid (a second
+    publisher, a shifted republication: not a whole number of periods after the state
+    before) are refused and counted (``off_grid_samples``): they made 5 and 15 ms
+    "transitions". A state more than ``JUMP_NS`` ahead of the newest (a clock glitch) waits
+    for a second state near it before it counts: alone, it moved the newest time for good
+    and the states of the next episode were forgotten as old (``lone_samples`` counts those
+    refused). An episode without a single transition (a recorder started late gets the
     latched records of episodes whose states it never saw) is not emitted.
     """
 
     KEEP_UNCLAIMED_NS = NS_PER_S    # states outside every known episode, kept this long
+    JUMP_NS = NS_PER_S              # a state this far ahead of the newest needs a neighbour
+    GRID_TOLERANCE = 0.25           # on the grid: within (strictly) this share of a period
 
     def __init__(self, task: TaskConfig) -> None:
         self.task = task
-        self.max_gap_ns = int(1.5 * task.period_s * NS_PER_S)
+        self.period_ns = int(round(task.period_s * NS_PER_S))
+        self._lone: JointSample | None = None           # far ahead, not confirmed yet
+        self.off_grid_samples = 0    # in an episode, off its dt grid: refused
+        self.lone_samples = 0        # far ahead of every other state, never confirmed
         self._samples: dict[int, JointSample] = {}
         self._starts: dict[tuple[int, int], Any] = {}   # (episode, start stamp) -> record
         self._caps: dict[tuple[int, int], int] = {}     # ... -> stamp of the next start
@@ -702,8 +734,43 @@ class TransitionBuilder:
         self.empty_episodes = 0      # finished with no transition (no states recorded)
 
     def add_sample(self, sample: JointSample) -> None:
-        self._samples[sample.stamp_ns] = sample
-        self._newest_ns = max(self._newest_ns, sample.stamp_ns)
+        stamp, lone = sample.stamp_ns, self._lone
+        if lone is not None and stamp == lone.stamp_ns:
+            return                              # a duplicate confirms nothing
+        if lone is not None and abs(stamp - lone.stamp_ns) <= self.JUMP_NS:
+            self._lone = None                   # a second state near it: time went on there
+            self._samples[lone.stamp_ns] = lone
+            self._newest_ns = max(self._newest_ns, lone.stamp_ns)
+        elif not self._newest_ns or stamp > self._newest_ns + self.JUMP_NS:
+            if lone is not None:                # the earlier one never got a neighbour
+                self.lone_samples += 1
+            self._lone = sample
+            return
+        self._samples[stamp] = sample
+        self._newest_ns = max(self._newest_ns, stamp)
+
+    @property
+    def refused_samples(self) -> int:
+        """States refused as off the grid or as a lone far-future stamp."""
+        return self.off_grid_samples + self.lone_samples
+
+    def _periods(self, gap_ns: int) -> int:
+        """How many whole periods ``gap_ns`` is (0 if it is no whole number >= 1)."""
+        n = round(gap_ns / self.period_ns)
+        ok = n >= 1 and abs(gap_ns - n * self.period_ns) < self.GRID_TOLERANCE * self.period_ns
+        return n if ok else 0
+
+    def _on_grid(self, stamps: list[int]) -> list[int]:
+        """The sorted ``stamps`` on the dt grid: each a whole number of periods after the one
+        kept before it. A state off that grid is kept only when the next is one period
+        after it (a restarted bridge schedule shifts the grid); the others are refused."""
+        kept: list[int] = []
+        for i, stamp in enumerate(stamps):
+            if kept and not self._periods(stamp - kept[-1]):
+                if i + 1 == len(stamps) or self._periods(stamps[i + 1] - stamp) != 1:
+                    continue
+            kept.append(stamp)
+        return kept
 
     def add_event(self, event: Any) -> None:
         """An ``rthcp_core.bag.EpisodeEvent`` (duplicates, e.g. latched re-deliveries, ignored)."""
@@ -744,11 +811,13 @@ class TransitionBuilder:
                 if cap is None or not (self._newest_ns >= cap or final):
                     continue
                 stamps = sorted(s for s in self._samples if start.stamp_ns <= s < cap)
-                self._emit(out, key, start, None, stamps, len(stamps))
+                self._emit(out, key, start, None, stamps, None)
                 continue
             stamps = sorted(s for s in self._samples if start.stamp_ns <= s <= end.stamp_ns)
             expected = end.tick - start.tick + 1
-            if not (len(stamps) >= expected or self._newest_ns > end.stamp_ns or final):
+            # off-grid extras must not make an episode look whole before its last ticks came
+            if not (len(self._on_grid(stamps)) >= expected or self._newest_ns > end.stamp_ns
+                    or final):
                 continue
             del self._ends[(end.episode, end.stamp_ns)]
             self._emit(out, key, start, end, stamps, expected)
@@ -767,14 +836,17 @@ class TransitionBuilder:
             # never into the next episode, whose start record did come
             cap = min(self._caps.get(key, until_ns + 1), until_ns + 1)
             stamps = sorted(s for s in self._samples if start.stamp_ns <= s < cap)
-            self._emit(out, key, start, None, stamps, len(stamps))
+            self._emit(out, key, start, None, stamps, None)
         self._forget_old()
         return out
 
     def _emit(self, out: list, key: tuple[int, int], start, end, stamps: list[int],
-              expected: int) -> None:
+              expected: int | None) -> None:
+        """``expected`` ticks (None: as many as on the grid, the records do not say)."""
         self._done.add(key)
-        episode = self._episode(start, end, stamps, expected)
+        kept = self._on_grid(stamps)
+        self.off_grid_samples += len(stamps) - len(kept)
+        episode = self._episode(start, end, kept, len(kept) if expected is None else expected)
         if episode.transitions:
             out.append(episode)
         else:
@@ -786,7 +858,7 @@ class TransitionBuilder:
         transitions = []
         for before, after in zip(stamps, stamps[1:]):
             s0, s1 = self._samples[before], self._samples[after]
-            if after - before > self.max_gap_ns or s1.applied_voltage_v is None:
+            if self._periods(after - before) != 1 or s1.applied_voltage_v is None:
                 continue
             action = float(np.clip(s1.applied_voltage_v / self.task.max_voltage_v, -1, 1))
             reward = float(task_fn.reward(s1.state, action))
@@ -819,6 +891,11 @@ class TransitionBuilder:
 
 # --------------------------------------------------------------------------- node parameters
 
+def _check_realtime_priority(priority: int) -> None:
+    """SCHED_FIFO priorities run from 1 to 99; 0 keeps the normal scheduler."""
+    _require(0 <= priority <= 99, "realtime_priority", priority, "must lie in [0, 99]")
+
+
 @dataclass
 class BridgeParams:
     """The bridge node: the robot (or its twin) behind /furuta/joint_states and /furuta/command."""
@@ -839,9 +916,8 @@ class BridgeParams:
                  "must be 'sim' or 'serial'")
         _require(self.max_episodes >= 0, "max_episodes", self.max_episodes, "must be >= 0")
         _require(self.eval_every >= 0, "eval_every", self.eval_every, "must be >= 0")
-        _require(0 <= self.realtime_priority <= 99, "realtime_priority", self.realtime_priority,
-                 "must lie in [0, 99]")
-        _positive_param(self, "diagnostics_period_s")
+        _check_realtime_priority(self.realtime_priority)
+        _positive(self, "diagnostics_period_s", prefix="")
 
 
 @dataclass
@@ -855,15 +931,14 @@ class ExecutorParams:
     diagnostics_period_s: float = 1.0    # /diagnostics publication period
 
     def __post_init__(self) -> None:
-        _require(0 <= self.realtime_priority <= 99, "realtime_priority", self.realtime_priority,
-                 "must lie in [0, 99]")
+        _check_realtime_priority(self.realtime_priority)
         _require(self.out_of_bounds in ("clamp", "refuse"), "out_of_bounds", self.out_of_bounds,
                  "must be 'clamp' or 'refuse'")
         # a gap (a dead planner) must leave the robot at rest, and the planner's mirror
         # predicts 0 V on uncovered ticks
         _require(self.fallback_voltage_v == 0.0, "fallback_voltage_v",
                  self.fallback_voltage_v, "must be 0.0: a tick no plan covers plays 0 V")
-        _positive_param(self, "diagnostics_period_s")
+        _positive(self, "diagnostics_period_s", prefix="")
 
 
 @dataclass
@@ -879,14 +954,13 @@ class PlannerParams:
     diagnostics_period_s: float = 1.0    # /diagnostics publication period
 
     def __post_init__(self) -> None:
-        _require(0 <= self.realtime_priority <= 99, "realtime_priority", self.realtime_priority,
-                 "must lie in [0, 99]")
+        _check_realtime_priority(self.realtime_priority)
         _require(self.calibration_plans >= 5, "calibration_plans", self.calibration_plans,
                  "must be >= 5")
         _require(isinstance(self.calibration_margin, (int, float))
                  and 1.0 <= self.calibration_margin <= 10.0, "calibration_margin",
                  self.calibration_margin, "must lie in [1, 10]")
-        _positive_param(self, "diagnostics_period_s")
+        _positive(self, "diagnostics_period_s", prefix="")
 
 
 @dataclass
@@ -895,9 +969,9 @@ class RecorderParams:
 
     output: str = "runs/bags"            # parent directory; each run records output/<bag_name>
     bag_name: str = ""                   # "" = rthcp_<YYYYmmdd_HHMMSS>
-    topics: list[str] = field(default_factory=lambda: [
-        "/furuta/joint_states", "/furuta/command", "/rthcp/plan", "/rthcp/episode",
-        "/rthcp/checkpoint", "/diagnostics"])  # topics recorded (known types only)
+    topics: list[str] = field(
+        default_factory=lambda: list(MESSAGE_TYPES))  # topics recorded: the graph's at once,
+    #                                                   others once they have a publisher
     max_bag_duration_s: float = 30.0     # close a split after this long (0 = never)
     split_on_episode: bool = True        # also split just before each episode start record
     chunk_duration_s: float = 1.0        # a crash loses at most about this much data
@@ -908,7 +982,7 @@ class RecorderParams:
                  "topics", self.topics, "must be a non-empty list of absolute topic names")
         _require(self.max_bag_duration_s >= 0, "max_bag_duration_s", self.max_bag_duration_s,
                  "must be >= 0")
-        _positive_param(self, "chunk_duration_s", "diagnostics_period_s")
+        _positive(self, "chunk_duration_s", "diagnostics_period_s", prefix="")
         _require("/" not in self.bag_name, "bag_name", self.bag_name, "must be a plain name")
 
 
@@ -927,8 +1001,8 @@ class LearnerParams:
     diagnostics_period_s: float = 1.0    # /diagnostics publication period
 
     def __post_init__(self) -> None:
-        _positive_param(self, "poll_period_s", "stale_split_s", "announce_period_s",
-                        "diagnostics_period_s")
+        _positive(self, "poll_period_s", "stale_split_s", "announce_period_s",
+                  "diagnostics_period_s", prefix="")
         _require(self.keep_checkpoints >= 1, "keep_checkpoints", self.keep_checkpoints,
                  "must be >= 1")
         _require(0 <= self.nice <= 19, "nice", self.nice, "must lie in [0, 19]")
@@ -937,63 +1011,133 @@ class LearnerParams:
                  "must name a directory")
 
 
-def _positive_param(obj: Any, *names: str) -> None:
-    for name in names:
-        value = getattr(obj, name)
-        _require(isinstance(value, (int, float)) and math.isfinite(value) and value > 0,
-                 name, value, "must be a finite number > 0")
-
-
 def describe_fields(cls: type) -> dict[str, str]:
-    """Field name -> its trailing ``# comment`` in the class source (the parameter description).
+    """Field name -> its ``# comment`` in the class source (the parameter description).
 
-    Fields without a comment get the type as description, so every parameter has one.
+    The comment may sit on any line of the field (a default written over several lines),
+    and goes on over the comment-only lines right below whose text is aligned under it
+    (``#`` at the field's indent, then spaces); the parts are joined with spaces. A field
+    without a comment gets ``generated_description``, which the tests refuse for every
+    node parameter.
     """
-    descriptions: dict[str, str] = {}
-    try:
-        source = inspect.getsource(cls)
-    except (OSError, TypeError):
-        source = ""
     names = {f.name for f in dataclasses.fields(cls)}
-    line_names: dict[int, str] = {}
-    for number, line in enumerate(source.splitlines(), start=1):
-        head = line.strip().split(":", 1)[0]
-        if head in names and line.startswith("    ") and not line.startswith("     "):
-            line_names[number] = head
+    parts: dict[str, list[str]] = {}
     try:
-        for tok in tokenize.generate_tokens(io.StringIO(source).readline):
-            if tok.type == tokenize.COMMENT and tok.start[0] in line_names:
-                descriptions.setdefault(line_names[tok.start[0]], tok.string.lstrip("# ").strip())
-    except (tokenize.TokenError, IndentationError):
-        pass
-    hints = typing.get_type_hints(cls)
-    for f in dataclasses.fields(cls):
-        descriptions.setdefault(f.name, f"{f.name} ({getattr(hints[f.name], '__name__', hints[f.name])})")
-    return descriptions
-
-
-def flatten(config: Any, prefix: str = "") -> dict[str, tuple[Any, str]]:
-    """Dotted name -> (value, description) of every ROS-expressible field of a dataclass tree.
-
-    Mappings (e.g. ``twin.param_errors``) have no ROS parameter type and are left to the
-    ``run_config`` YAML file.
-    """
-    out: dict[str, tuple[Any, str]] = {}
-    descriptions = describe_fields(type(config))
-    for f in dataclasses.fields(config):
-        value = getattr(config, f.name)
-        name = f"{prefix}{f.name}"
-        if dataclasses.is_dataclass(value):
-            out.update(flatten(value, name + "."))
-        elif isinstance(value, dict):
+        source = textwrap.dedent(inspect.getsource(cls))
+        tokens = list(tokenize.generate_tokens(io.StringIO(source).readline))
+    except (OSError, TypeError, tokenize.TokenError, IndentationError):
+        tokens = []
+    depth = 0
+    line_start = True       # the next code token opens a statement
+    current = None          # the field whose statement (or comment below it) is being read
+    in_statement = False
+    comment_col = None      # column of the field's first comment
+    last_line = 0           # the line a continuation comment must directly follow
+    for i, tok in enumerate(tokens):
+        if tok.type in (tokenize.INDENT, tokenize.DEDENT, tokenize.NEWLINE):
+            depth += {tokenize.INDENT: 1, tokenize.DEDENT: -1}.get(tok.type, 0)
+            line_start = True
+            if tok.type == tokenize.NEWLINE and current is not None:
+                in_statement, last_line = False, tok.start[0]
+            else:
+                current = None
             continue
-        else:
-            out[name] = (value, descriptions[f.name])
-    return out
+        if tok.type == tokenize.COMMENT:
+            if current is None:
+                continue
+            body = tok.string[1:]
+            if in_statement:
+                parts[current].append(body.strip())
+                comment_col = tok.start[1] if comment_col is None else comment_col
+                continue
+            text_col = tok.start[1] + 1 + len(body) - len(body.lstrip())
+            if comment_col is not None and tok.start[0] == last_line + 1 \
+                    and text_col >= comment_col:
+                parts[current].append(body.strip())
+                last_line = tok.start[0]
+            else:
+                current = None
+            continue
+        if tok.type in (tokenize.NL, tokenize.ENDMARKER):
+            continue
+        if line_start:
+            line_start = False
+            current, in_statement, comment_col = None, False, None
+            if depth == 1 and tok.type == tokenize.NAME and tok.string in names \
+                    and i + 1 < len(tokens) and tokens[i + 1].string == ":":
+                current, in_statement = tok.string, True
+                parts[current] = []
+    hints = typing.get_type_hints(cls)
+    descriptions = {name: " ".join(p for p in texts if p) for name, texts in parts.items()}
+    return {f.name: descriptions.get(f.name) or generated_description(f.name, hints[f.name])
+            for f in dataclasses.fields(cls)}
+
+
+def type_name(hint: Any) -> str:
+    """An annotation as written: ``float``, ``list[str]``."""
+    return str(hint) if typing.get_origin(hint) else getattr(hint, "__name__", str(hint))
+
+
+def generated_description(name: str, hint: Any) -> str:
+    """The description of a field that has no comment: ``"<name> (<type>)"``."""
+    return f"{name} ({type_name(hint)})"
+
+
+@dataclass(frozen=True)
+class NodeParameter:
+    """One ROS parameter of a node: what it declares, and what ``--help`` lists."""
+
+    name: str            # dotted: "diagnostics_period_s", "task.period_s", "safety.max_voltage_v"
+    default: Any
+    type_name: str       # the field's annotation: "float", "list[str]"
+    description: str     # the field's comment (describe_fields)
+    group: str           # "node": its Params; "run": a RunConfig field; "extra": extra_sections
+
+
+def _field_parameters(config: Any, prefix: str, group: str,
+                      only: str | None = None) -> list[NodeParameter]:
+    """The ROS-expressible fields of a dataclass tree (``only``: of that one field);
+    mappings (``twin.param_errors``) have no ROS type and are left to the run_config YAML."""
+    descriptions = describe_fields(type(config))
+    hints = typing.get_type_hints(type(config))
+    rows: list[NodeParameter] = []
+    for f in dataclasses.fields(config):
+        if only is not None and f.name != only:
+            continue
+        value = getattr(config, f.name)
+        if dataclasses.is_dataclass(value):
+            rows += _field_parameters(value, f"{prefix}{f.name}.", group)
+        elif not isinstance(value, dict):
+            rows.append(NodeParameter(prefix + f.name, value, type_name(hints[f.name]),
+                                      descriptions[f.name], group))
+    return rows
+
+
+def parameter_table(params: Any = None, run: Any = None, run_sections: Sequence[str] = (),
+                    extra_sections: Mapping[str, Any] | None = None) -> list[NodeParameter]:
+    """Every parameter a node declares, in declaration order: the fields of ``params`` (its
+    ``<Node>Params`` instance), the ``run_sections`` of RunConfig ``run`` (a scalar field
+    like ``seed`` or a whole section like ``task``; ``run``'s values are the defaults) and
+    each extra section (``{"safety": SafetyConfig}``: a dataclass, or an instance of one).
+    ``rthcp_ros.common`` declares these and prints them for ``--help``: one list for both.
+    """
+    rows = [] if params is None else _field_parameters(params, "", "node")
+    if run_sections:
+        known = {f.name for f in dataclasses.fields(run)}
+        for section in run_sections:
+            if section not in known:
+                raise ValueError(f"run section {section!r}: not a field of "
+                                 f"{type(run).__name__} ({sorted(known)})")
+            rows += _field_parameters(run, "", "run", only=section)
+    for section, extra in (extra_sections or {}).items():
+        rows += _field_parameters(extra() if isinstance(extra, type) else extra,
+                                  section + ".", "extra")
+    return rows
 
 
 def unflatten(values: Mapping[str, Any]) -> dict[str, Any]:
-    """Inverse of ``flatten`` for the values: {'task.period_s': x} -> {'task': {'period_s': x}}."""
+    """Dotted parameter names -> the nested dict ``from_dict`` takes:
+    {'task.period_s': x} -> {'task': {'period_s': x}}."""
     nested: dict[str, Any] = {}
     for name, value in values.items():
         parts = name.split(".")
@@ -1025,27 +1169,47 @@ def require_known(names: Iterable[str], known: Iterable[str]) -> None:
 
 # --------------------------------------------------------------------------- networks
 
-def networks_from_payload(payload: Mapping[str, Any]) -> tuple[Any, Any, dict]:
+def networks_from_payload(payload: Mapping[str, Any], expected: Any = None
+                          ) -> tuple[Any, Any, dict]:
     """(model, agent, meta) rebuilt from a learner checkpoint payload, for the planner.
 
-    The architecture comes from the payload's own config, so a planner started with other
-    sizes still loads what the learner trained. Raises InvalidInput / ConfigError on a
-    payload that does not fit.
+    The architecture comes from the payload's own config. With ``expected`` (the planner's
+    RunConfig) a checkpoint trained under another configuration is refused, ConfigError
+    naming each field and both values (schedule.WEIGHTS_DEPEND_ON: algorithm, period,
+    voltage range, physics, model and network sizes: a TD3 baseline's unfitted model, or
+    one trained for 0.01 s, is no model to plan with here). Non-finite weights (a diverged
+    learner: every plan would be a random +-V_max sample) and malformed parts raise
+    InvalidInput naming them.
     """
+    from rthcp_core.checkpoint import require_finite_tensors
     from rthcp_core.config import RunConfig, from_dict
     from rthcp_core.model import make_model
+    from rthcp_core.schedule import require_same_networks
     from rthcp_core.td3 import TD3Agent
 
     for key in ("config", "model", "agent", "meta"):
         if key not in payload:
             raise InvalidInput(f"checkpoint payload lacks {key!r} (has {sorted(payload)})")
+        if not isinstance(payload[key], Mapping):
+            raise InvalidInput(f"checkpoint payload[{key!r}] is a "
+                               f"{type(payload[key]).__name__}: expected a mapping")
     config = from_dict(RunConfig, dict(payload["config"]), "checkpoint config")
+    if expected is not None:
+        require_same_networks(dict(payload["config"]), expected, "the checkpoint")
+    require_finite_tensors("checkpoint model", payload["model"])
+    require_finite_tensors("checkpoint agent", payload["agent"])
     model = make_model(config.model, config.physics, config.task)
     try:
         model.load_state_dict(payload["model"])
-    except (RuntimeError, KeyError) as err:
+    except (RuntimeError, KeyError, TypeError, ValueError) as err:
         raise InvalidInput(f"checkpoint model weights do not fit: {err}") from None
     model.eval()
     agent = TD3Agent(config.td3, config.seed)
-    agent.load_state_dict(payload["agent"])
+    try:
+        agent.load_state_dict(payload["agent"])
+    except InvalidInput:
+        raise
+    except (RuntimeError, KeyError, TypeError, ValueError, IndexError) as err:
+        raise InvalidInput(f"checkpoint agent state does not load: {type(err).__name__}: "
+                           f"{str(err)[:300]}") from None
     return model, agent, dict(payload["meta"])

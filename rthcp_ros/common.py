@@ -32,19 +32,14 @@ from rclpy.qos import DurabilityPolicy, HistoryPolicy, QoSProfile, ReliabilityPo
 
 from rthcp_core.bag import EpisodeEvent
 from rthcp_core.config import ConfigError, RunConfig, from_dict, load_config
-from rthcp_core.ros_logic import joint_state_sample, stamp_to_ns
+from rthcp_core.ros_logic import NodeParameter, diagnostic_values, joint_state_sample, merge, \
+    parameter_table, require_known, stamp_to_ns, unflatten
+from rthcp_core.topics import CHECKPOINT, COMMAND, DIAGNOSTICS, EPISODE, JOINT_STATES, PLAN
 from rthcp_core.validation import InvalidInput
-from rthcp_core.ros_logic import describe_fields, diagnostic_values, flatten, merge, \
-    require_known, unflatten
 
 # ---------------------------------------------------------------------------- topics and QoS
 
-JOINT_STATES = "/furuta/joint_states"
-COMMAND = "/furuta/command"
-PLAN = "/rthcp/plan"
-EPISODE = "/rthcp/episode"
-CHECKPOINT = "/rthcp/checkpoint"
-DIAGNOSTICS = "/diagnostics"
+# the topic names live in rthcp_core.topics; the nodes use them as common.<NAME>
 RESET_SERVICE = "/furuta/reset"
 
 
@@ -87,52 +82,40 @@ def _ros_value(value: Any) -> Any:
     return list(value)
 
 
-def declare_dataclass(node: Node, defaults: Any, prefix: str = "") -> dict[str, Any]:
-    """Declare every field of a dataclass instance (dotted names for nested ones); return
-    the values the node was given, as a nested dict ready for ``from_dict``."""
+def _declare(node: Node, rows: Sequence[NodeParameter]) -> dict[str, Any]:
+    """Declare each parameter of the table; the nested values the node was given."""
     values: dict[str, Any] = {}
-    for name, (default, description) in flatten(defaults).items():
-        full = prefix + name
-        descriptor = ParameterDescriptor(name=full, description=description,
+    for row in rows:
+        descriptor = ParameterDescriptor(name=row.name, description=row.description,
                                          dynamic_typing=True)
-        value = node.declare_parameter(full, default, descriptor).value
-        values[name] = _ros_value(value)
+        values[row.name] = _ros_value(node.declare_parameter(row.name, row.default,
+                                                             descriptor).value)
     return unflatten(values)
 
 
 def declare_node_parameters(node: Node, params_cls: type, run_sections: Sequence[str] = (),
                             extra_sections: Mapping[str, type] | None = None
                             ) -> tuple[Any, RunConfig, dict[str, Any]]:
-    """Declare and read the node's parameters; ConfigError names any bad one.
+    """Declare and read the node's parameters (``ros_logic.parameter_table``, the list
+    ``--help`` prints); ConfigError names any bad one.
 
     ``run_sections`` are the RunConfig fields the node exposes as parameters (top-level
-    scalars like ``seed`` or whole sections like ``task``); ``extra_sections`` are further
-    config dataclasses (``safety`` -> SafetyConfig) returned built in the third value.
+    scalars like ``seed`` or whole sections like ``task``), with the ``run_config`` file's
+    values as defaults; ``extra_sections`` are further config dataclasses (``safety`` ->
+    SafetyConfig) returned built in the third value.
     """
-    node_values = declare_dataclass(node, params_cls())
-    params = from_dict(params_cls, node_values, params_cls.__name__)
+    node_rows = parameter_table(params_cls())
+    params = from_dict(params_cls, _declare(node, node_rows), params_cls.__name__)
     base = load_config(getattr(params, "run_config", "") or None)
-    exposed = {}
-    known = set(flatten(params_cls()))
-    for section in run_sections:
-        value = getattr(base, section)
-        if dataclasses.is_dataclass(value):
-            exposed[section] = declare_dataclass(node, value, section + ".")
-            known.update(section + "." + n for n in flatten(value))
-        else:
-            description = describe_fields(RunConfig).get(section, section)
-            descriptor = ParameterDescriptor(name=section, description=description,
-                                             dynamic_typing=True)
-            exposed[section] = _ros_value(node.declare_parameter(section, value,
-                                                                 descriptor).value)
-            known.add(section)
-    extras = {}
-    for section, cls in (extra_sections or {}).items():
-        values = declare_dataclass(node, cls(), section + ".")
-        known.update(section + "." + n for n in flatten(cls()))
-        extras[section] = from_dict(cls, values, cls.__name__)
+    extra_sections = extra_sections or {}
+    run_rows = parameter_table(run=base, run_sections=run_sections)
+    extra_rows = parameter_table(extra_sections=extra_sections)
+    exposed = _declare(node, run_rows)
+    extra_values = _declare(node, extra_rows)
+    extras = {section: from_dict(cls, extra_values.get(section, {}), cls.__name__)
+              for section, cls in extra_sections.items()}
     given = set(getattr(node, "_parameter_overrides", {}) or {}) - _BUILTIN_PARAMETERS
-    require_known(given, known)
+    require_known(given, [row.name for row in node_rows + run_rows + extra_rows])
     run = from_dict(RunConfig, merge(dataclasses.asdict(base), exposed), "RunConfig")
     return params, run, extras
 
@@ -214,22 +197,13 @@ def now_ns(node: Node) -> int:
 
 def _help_text(prog: str, summary: str, params_cls: type, run_sections: Sequence[str],
                extra_sections: Mapping[str, type]) -> str:
+    """The parameters ``declare_node_parameters`` declares, with the built-in defaults (a
+    ``run_config`` file given at start-up replaces those of the RunConfig sections)."""
     lines = [f"usage: ros2 run rthcp_ros {prog} --ros-args --params-file config/{prog}.yaml "
              "[-p name:=value ...]", "", summary, "", "parameters:"]
-    for name, (default, description) in flatten(params_cls()).items():
-        lines.append(f"  {name} (default {default!r}): {description}")
-    base = RunConfig()
-    for section in run_sections:
-        value = getattr(base, section)
-        if dataclasses.is_dataclass(value):
-            for name, (default, description) in flatten(value).items():
-                lines.append(f"  {section}.{name} (default {default!r}): {description}")
-        else:
-            lines.append(f"  {section} (default {value!r}): "
-                         f"{describe_fields(RunConfig).get(section, section)}")
-    for section, cls in extra_sections.items():
-        for name, (default, description) in flatten(cls()).items():
-            lines.append(f"  {section}.{name} (default {default!r}): {description}")
+    for row in parameter_table(params_cls(), RunConfig(), run_sections, extra_sections):
+        lines.append(f"  {row.name} ({row.type_name}, default {row.default!r}): "
+                     f"{row.description}")
     return "\n".join(lines)
 
 
@@ -373,7 +347,3 @@ def flush_publishers(node: Node, timeout_s: float = FLUSH_TIMEOUT_S) -> bool:
         left_s = max(0.0, deadline - time.monotonic())
         acked = publisher.wait_for_all_acked(Duration(nanoseconds=int(left_s * 1e9))) and acked
     return acked
-
-
-def monotonic_ns() -> int:
-    return time.monotonic_ns()

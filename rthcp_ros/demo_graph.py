@@ -45,7 +45,6 @@ STOP_TIMEOUT_S = {"bridge": 20.0, "executor": 20.0, "planner": 20.0, "recorder":
                   "learner": 120.0}   # the learner finishes its update, then checkpoints
 STARTUP_TIMEOUT_S = 300.0   # imports, calibration and DDS discovery on a loaded machine
 DOMAIN_RANGE = (100, 200)
-DIAGNOSTIC_NODES = ("bridge", "executor", "planner", "learner", "recorder")
 
 
 # ---------------------------------------------------------------------------- pure parts

@@ -80,7 +80,8 @@ class LearnerNode(Node):
         self.splits_skipped = 0
         self.splits_recovered = 0            # crash-left splits read as far as they go
         self.messages_recovered = 0
-        self.states_refused = 0
+        self.states_refused = 0              # recorded joint states that fail the checks
+        self.episode_records_refused = 0     # recorded /rthcp/episode records that do
         self.episodes = 0
         self.last_return = {"train": float("nan"), "eval": float("nan")}
         self.best_eval_return = float("nan")
@@ -188,7 +189,10 @@ class LearnerNode(Node):
                 else:
                     self.builder.add_event(decode_episode_event(cdr))
             except InvalidInput as err:
-                self.states_refused += 1
+                if topic == common.JOINT_STATES:
+                    self.states_refused += 1
+                else:
+                    self.episode_records_refused += 1
                 self.get_logger().warning(f"refused recorded {topic} message: {err}",
                                           throttle_duration_sec=5.0)
         return newest_ns
@@ -264,6 +268,7 @@ class LearnerNode(Node):
                 "version": s.version, "checkpoint_version": self.announced_version,
                 "episodes": self.episodes, "splits_read": len(self.processed),
                 "splits_skipped": self.splits_skipped, "states_refused": self.states_refused,
+                "episode_records_refused": self.episode_records_refused,
                 "splits_recovered": self.splits_recovered,
                 "messages_recovered": self.messages_recovered,
                 "last_train_return": self.last_return["train"],

@@ -22,20 +22,15 @@ from pathlib import Path
 from rclpy.node import Node
 from rclpy.qos import DurabilityPolicy, QoSProfile, ReliabilityPolicy
 
-from rthcp_core.bag import EPISODE_TOPIC, BagWriter, decode_episode_event, qos_profile_yaml
+from rthcp_core.bag import BagWriter, decode_episode_event, qos_profile_yaml
 from rthcp_core.config import ConfigError
 from rthcp_core.ros_logic import RecorderParams
+from rthcp_core.topics import EPISODE, MESSAGE_TYPES
 from rthcp_core.validation import InvalidInput
 from rthcp_ros import common
 
 SUMMARY = "recorder: raw (undeserialised) messages into a rosbag2 mcap bag, split by time/episode."
 
-KNOWN_TYPES = {common.JOINT_STATES: "sensor_msgs/msg/JointState",
-               common.COMMAND: "std_msgs/msg/Float64MultiArray",
-               common.PLAN: "trajectory_msgs/msg/JointTrajectory",
-               common.EPISODE: "std_msgs/msg/String",
-               common.CHECKPOINT: "std_msgs/msg/String",
-               common.DIAGNOSTICS: "diagnostic_msgs/msg/DiagnosticArray"}
 QUEUE_LIMIT = 20_000
 
 
@@ -76,9 +71,9 @@ class RecorderNode(Node):
         # a write that fails (disk full, directory gone) ends the node, instead of a recorder
         # that still receives and counts while nothing reaches the bag
         self._thread = common.start_worker(self, self._write_loop, "recorder-writer")
-        for topic in p.topics:
-            if topic in KNOWN_TYPES:
-                self._subscribe(topic, KNOWN_TYPES[topic], common.QOS_BY_TOPIC[topic])
+        for topic in p.topics:      # the graph's own topics at once, others once published
+            if topic in MESSAGE_TYPES:
+                self._subscribe(topic, MESSAGE_TYPES[topic], common.QOS_BY_TOPIC[topic])
         self._discover()
         if len(self._subscribed) < len(p.topics):
             self.create_timer(1.0, self._discover)
@@ -138,7 +133,7 @@ class RecorderNode(Node):
             if item is None:
                 return
             topic, data, log_ns = item
-            if topic == EPISODE_TOPIC and self.params.split_on_episode:
+            if topic == EPISODE and self.params.split_on_episode:
                 try:
                     if decode_episode_event(data).event == "start":
                         self.writer.new_split()  # the finished episode is in closed splits

@@ -1,6 +1,7 @@
 """rthcp_core.ros_logic: what the ROS nodes decide, tested without ROS."""
 from __future__ import annotations
 
+import dataclasses
 import math
 
 import numpy as np
@@ -9,14 +10,16 @@ import torch
 
 from rthcp_core import task as task_fn
 from rthcp_core.bag import EpisodeEvent
-from rthcp_core.config import ConfigError, RunConfig, TaskConfig, from_dict
+from rthcp_core.config import ConfigError, RunConfig, SafetyConfig, SerialConfig, TaskConfig, \
+    from_dict
 from rthcp_core.ros_logic import (BridgeParams, DecisionSchedule, ExecutorLogic,
                                   ExecutorParams, LearnerParams, PlannerLogic, PlannerParams,
                                   RecorderParams, StampTicks, TickJitter, TransitionBuilder,
                                   JointSample, check_plan, describe_fields, diagnostic_values,
-                                  flatten, format_value, joint_state_fields, joint_state_sample,
-                                  merge, networks_from_payload, ns_to_stamp, plan_points,
-                                  require_known, stamp_to_ns, unflatten)
+                                  format_value, generated_description, joint_state_fields,
+                                  joint_state_sample, merge, networks_from_payload, ns_to_stamp,
+                                  parameter_table, plan_points, require_known, stamp_to_ns,
+                                  unflatten)
 from rthcp_core.validation import InvalidInput
 
 DT = 0.02
@@ -199,7 +202,11 @@ def test_a_plan_that_comes_before_its_state_is_held_for_it():
 
 def test_decision_schedule_every_d_and_late_when_busy():
     sched = DecisionSchedule(3)
-    decided = [k for k in range(7) if sched.on_state() and (sched.done() or True)]
+    decided = []
+    for k in range(7):
+        if sched.on_state():
+            decided.append(k)
+            sched.done()
     assert decided == [0, 3, 6] and sched.late == 0
     sched = DecisionSchedule(2)
     assert sched.on_state()                          # tick 0, inference runs long
@@ -216,7 +223,8 @@ def test_decision_schedule_does_not_call_the_first_decision_after_a_pause_late()
     # so the new episode's first decision is on time (it was counted late, and the planner's
     # /diagnostics said WARN "decisions late" after every homing)
     sched = DecisionSchedule(2)
-    assert sched.on_state() and (sched.done() or True)          # tick 0
+    assert sched.on_state()                                      # tick 0
+    sched.done()
     assert not sched.on_state()                                  # tick 1
     assert [sched.on_state(active=False) for _ in range(10)] == [False] * 10
     assert sched.on_state() and sched.late == 0                  # tick 12
@@ -282,7 +290,8 @@ def test_an_outage_skips_its_ticks_on_both_sides_and_drops_their_actions_as_past
 
 def test_decision_schedule_counts_an_outage_as_no_late_decision():
     sched = DecisionSchedule(2)
-    assert sched.on_state(tick=0) and (sched.done() or True)
+    assert sched.on_state(tick=0)
+    sched.done()
     assert sched.on_state(tick=30) and sched.late == 0    # ticks 1..29 never came
     sched.done()
     assert not sched.on_state(tick=31) and sched.on_state(tick=32) and sched.late == 0
@@ -364,7 +373,8 @@ def test_duplicate_and_older_episode_records_change_nothing():
 
 def test_a_decision_from_the_previous_episode_is_not_published_or_mirrored():
     planner = PlannerLogic(2, DT)
-    assert planner.on_state(T0).tick == 0 and (planner.schedule.done() or True)
+    assert planner.on_state(T0).tick == 0
+    planner.schedule.done()
     assert planner.on_state(T0 + DT_NS) is None
     job = planner.on_state(T0 + 2 * DT_NS)   # in flight while the episode changes
     assert job.tick == 2 and planner.on_state(T0 + 3 * DT_NS) is None
@@ -600,14 +610,83 @@ def test_invalid_node_parameters_name_the_parameter_and_value(cls, values, name)
         from_dict(cls, values, cls.__name__)
 
 
-def test_every_parameter_has_a_description_from_the_field_comment():
-    task = describe_fields(TaskConfig)
-    assert task["period_s"].startswith("control period")
-    for cls in (BridgeParams, ExecutorParams, PlannerParams, RecorderParams, LearnerParams,
-                RunConfig):
-        descriptions = describe_fields(cls)
-        assert all(descriptions.values()), cls
+NODE_PARAMS = (BridgeParams, ExecutorParams, PlannerParams, RecorderParams, LearnerParams)
+
+
+def test_no_node_parameter_falls_back_to_the_generated_description():
+    # every node's own parameters, every RunConfig field a node can expose (all sections,
+    # flattened) and the bridge's safety and serial sections: --help showed 20 of them as
+    # "actor_lr (float)"
+    assert describe_fields(TaskConfig)["period_s"].startswith("control period")
     assert describe_fields(BridgeParams)["backend"].startswith('"sim"')
+    rows = [row for cls in NODE_PARAMS for row in parameter_table(cls())]
+    rows += parameter_table(run=RunConfig(), run_sections=[f.name for f in
+                                                           dataclasses.fields(RunConfig)])
+    rows += parameter_table(extra_sections={"safety": SafetyConfig, "serial": SerialConfig})
+    assert len(rows) > 150
+    # generated_description: "<field name> (<type>)"
+    generated = [row.name for row in rows
+                 if row.description.startswith(row.name.split(".")[-1] + " (")]
+    assert generated == []
+
+
+@dataclasses.dataclass
+class _Commented:
+    """A class with every comment layout describe_fields reads."""
+
+    plain: int = 1                 # one line
+    wrapped: float = 2.0           # a comment that goes on
+    #                                over two more lines,
+    #                                aligned under it
+    spread: list[int] = dataclasses.field(
+        default_factory=lambda: [1, 2])  # on the last line of the field
+    bare: str = ""
+    # a section comment, not aligned: no field's
+    after: bool = True             # after the section comment
+
+    def method(self) -> None:
+        plain = 3                  # a local, not the field
+        del plain
+
+
+def test_describe_fields_joins_continued_comments_and_reads_multi_line_fields():
+    described = describe_fields(_Commented)
+    assert described == {
+        "plain": "one line",
+        "wrapped": "a comment that goes on over two more lines, aligned under it",
+        "spread": "on the last line of the field",
+        "bare": "bare (str)",                       # generated_description("bare", str)
+        "after": "after the section comment"}
+    assert generated_description("bare", str) == "bare (str)"
+    assert generated_description("xs", list[int]) == "xs (list[int])"
+    serial = describe_fields(SerialConfig)
+    assert serial["clock_drift_ppm"].endswith("ceramic resonators (Arduino Mega, Uno) up to 5000")
+    assert serial["spin_before_state_s"].endswith("0 = block in select throughout")
+    assert describe_fields(RecorderParams)["topics"].startswith("topics recorded")
+
+
+def test_parameter_table_lists_what_a_node_declares_in_order():
+    run = from_dict(RunConfig, {"seed": 7, "task": {"period_s": 0.01}})
+    rows = parameter_table(ExecutorParams(), run, ["seed", "task"], {"safety": SafetyConfig})
+    names = [row.name for row in rows]
+    node = [f.name for f in dataclasses.fields(ExecutorParams)]
+    task = ["task." + f.name for f in dataclasses.fields(TaskConfig)]
+    safety = ["safety." + f.name for f in dataclasses.fields(SafetyConfig)]
+    assert names == node + ["seed"] + task + safety
+    by_name = {row.name: row for row in rows}
+    # defaults come from the given run config (a run_config file), types from the fields
+    assert by_name["seed"].default == 7 and by_name["seed"].type_name == "int"
+    assert by_name["task.period_s"].default == 0.01
+    assert by_name["task.period_s"].description == describe_fields(TaskConfig)["period_s"]
+    assert by_name["out_of_bounds"].group == "node" and by_name["seed"].group == "run"
+    assert by_name["safety.max_voltage_v"].group == "extra"
+    # mappings have no ROS type: twin.param_errors is left to the YAML file
+    twin = parameter_table(run=RunConfig(), run_sections=["twin"])
+    assert "twin.substeps" in {r.name for r in twin}
+    assert "twin.param_errors" not in {r.name for r in twin}
+    assert parameter_table(RecorderParams())[2].type_name == "list[str]"
+    with pytest.raises(ValueError, match="run section 'tsak'"):
+        parameter_table(run=RunConfig(), run_sections=["tsak"])
 
 
 def test_descriptions_say_what_the_ros_nodes_do_with_the_parameter():
@@ -623,11 +702,12 @@ def test_descriptions_say_what_the_ros_nodes_do_with_the_parameter():
     assert "idle" in max_episodes and "stop publishing" not in max_episodes
 
 
-def test_flatten_unflatten_merge_rebuild_the_run_config():
+def test_parameter_table_unflatten_merge_rebuild_the_run_config():
     run = RunConfig()
-    flat = flatten(run)
-    assert flat["task.max_voltage_v"][0] == 4.0 and "twin.param_errors" not in flat
-    values = {name: value for name, (value, _) in flat.items()}
+    flat = {row.name: row.default for row in
+            parameter_table(run=run, run_sections=[f.name for f in dataclasses.fields(run)])}
+    assert flat["task.max_voltage_v"] == 4.0 and "twin.param_errors" not in flat
+    values = dict(flat)
     values["planner.horizon"] = 7
     rebuilt = from_dict(RunConfig, merge({"twin": {"param_errors": {}}}, unflatten(values)))
     assert rebuilt.planner.horizon == 7 and rebuilt.twin.param_errors == {}

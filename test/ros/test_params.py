@@ -50,3 +50,23 @@ def test_every_safety_parameter_has_its_own_description():
     assert described["pendulum_velocity_limit_rad_s"].startswith("|alpha_dot| beyond this trips")
     assert all(text.count("(") == text.count(")") for text in described.values())
     assert not described["homing_kd_v_s_per_rad"].startswith("homing_kd_v_s_per_rad (")
+
+
+@pytest.mark.parametrize("node", ["bridge", "executor", "planner", "recorder", "learner"])
+def test_help_lists_every_parameter_with_its_own_description(node, capsys):
+    """--help prints ros_logic.parameter_table, the list the node declares: each parameter
+    with its type, default and field comment, none with the generated "name (type)"."""
+    import importlib
+
+    module = importlib.import_module(f"rthcp_ros.{node}_node")
+    assert module.main([node, "--help"]) == 0            # before rclpy.init: no ROS needed
+    lines = [line for line in capsys.readouterr().out.splitlines() if line.startswith("  ")]
+    assert len(lines) >= 5
+    names = [line.split()[0] for line in lines]
+    assert len(names) == len(set(names)), names
+    assert "diagnostics_period_s" in names
+    for line in lines:
+        name, rest = line.strip().split(" ", 1)
+        assert rest.startswith("(") and ", default " in rest, line
+        description = rest.split("): ", 1)[1]
+        assert not description.startswith(name.split(".")[-1] + " ("), line
