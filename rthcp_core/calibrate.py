@@ -19,7 +19,7 @@ import dataclasses
 import math
 import platform
 import time
-from typing import Any, Callable, Sequence
+from typing import Any, Callable, Protocol, Sequence
 
 import numpy as np
 import torch
@@ -75,6 +75,67 @@ def _factory(planner: HybridPlanner | PlannerFactory) -> PlannerFactory:
     raise InvalidInput(f"planner = {planner!r}: need a HybridPlanner or horizon -> planner")
 
 
+class _Deciding(Protocol):
+    def decide(self, state: np.ndarray, pending: Any, explore: bool) -> Any: ...
+
+    def reset(self) -> None: ...
+
+
+class _PlanOnly:
+    """A bare planner seen as a controller: ``decide`` is one plan, nothing else."""
+
+    def __init__(self, planner: Any) -> None:
+        self.planner = planner
+
+    def decide(self, state: np.ndarray, pending: Any, explore: bool) -> Any:
+        return self.planner.plan(state, pending)
+
+    def reset(self) -> None:
+        pass                          # a planner built for the measurement and dropped
+
+
+def decision_times(controller: _Deciding, n: int, pending_steps: int, warmup: int = 10,
+                   seed: int = 0, update: Callable[[], Any] | None = None) -> list[float]:
+    """T_i (s) of ``n`` decisions without exploration, after ``warmup`` untimed ones.
+
+    The one way T_i is measured (trainer, planner node, Table I): plan inputs from
+    ``_states(n + warmup, seed)``, ``pending_steps`` zeros pending, ``update`` (e.g. one TD3
+    step) timed with each decision when given. The controller is reset afterwards, so no
+    warm start planned from a random state carries into the next decision.
+    """
+    if isinstance(n, bool) or not isinstance(n, int) or n < 1 \
+            or not isinstance(warmup, int) or warmup < 0 \
+            or not isinstance(pending_steps, int) or pending_steps < 0:
+        raise InvalidInput(f"n = {n!r}, warmup = {warmup!r}, pending_steps = "
+                           f"{pending_steps!r}: need integers n >= 1, warmup >= 0, "
+                           "pending_steps >= 0")
+    pending = np.zeros(pending_steps)
+    times = []
+    for i, state in enumerate(_states(n + warmup, seed)):
+        start = time.perf_counter()
+        controller.decide(state, pending, explore=False)
+        if update is not None:
+            update()
+        if i >= warmup:
+            times.append(time.perf_counter() - start)
+    controller.reset()
+    return times
+
+
+def table_row(times_s: Sequence[float], horizon: int, period_s: float,
+              update_included: bool = False) -> dict[str, Any]:
+    """One Table I row (T_i statistics, delay in periods, H_e,min) from measured T_i (s)."""
+    if len(times_s) == 0:
+        raise InvalidInput("times_s: empty, need at least one measured decision")
+    stats = _summary_ms(times_s)
+    return {"horizon": horizon, **stats,
+            "delay": stats["mean_ms"] / 1e3 / period_s,
+            "delay_p99": stats["p99_ms"] / 1e3 / period_s,
+            "he_min": he_min(stats["p99_ms"] / 1e3, period_s),
+            "he_min_mean": he_min(stats["mean_ms"] / 1e3, period_s),
+            "update_included": update_included, "n": len(times_s)}
+
+
 def measure_inference_time(planner: HybridPlanner | PlannerFactory,
                            horizons: Sequence[int] = (1, 3, 5, 10, 15), n: int = 200,
                            period_s: float = 0.02, pending_steps: int = 2,
@@ -91,29 +152,14 @@ def measure_inference_time(planner: HybridPlanner | PlannerFactory,
         raise InvalidInput(f"n = {n}, warmup = {warmup}, pending_steps = {pending_steps}: "
                            "need n >= 1, warmup >= 0, pending_steps >= 0")
     make = _factory(planner)
-    states = _states(n + warmup, seed)
-    pending = np.zeros(pending_steps)
     rows = []
     for horizon in horizons:
         if not (isinstance(horizon, int) and horizon >= 1):
             raise InvalidInput(f"horizon = {horizon!r}: must be an integer >= 1")
         planner_h = make(horizon)
         planner_h.warmup(pending_steps)
-        times = []
-        for i, state in enumerate(states):
-            start = time.perf_counter()
-            planner_h.plan(state, pending)
-            if update is not None:
-                update()
-            if i >= warmup:
-                times.append(time.perf_counter() - start)
-        stats = _summary_ms(times)
-        rows.append({"horizon": horizon, **stats,
-                     "delay": stats["mean_ms"] / 1e3 / period_s,
-                     "delay_p99": stats["p99_ms"] / 1e3 / period_s,
-                     "he_min": he_min(stats["p99_ms"] / 1e3, period_s),
-                     "he_min_mean": he_min(stats["mean_ms"] / 1e3, period_s),
-                     "update_included": update is not None, "n": n})
+        times = decision_times(_PlanOnly(planner_h), n, pending_steps, warmup, seed, update)
+        rows.append(table_row(times, horizon, period_s, update is not None))
     return rows
 
 

@@ -4,7 +4,8 @@ Time model (the same as on the robot): at tick k the bridge samples s_k and appl
 action the buffer holds for tick k for one period. A decision taken from s_k cannot reach
 tick k, so it plans for ticks k+d ... k+d+H^p-1, using the d actions still pending for
 ticks k ... k+d-1 to predict s_{k+d}. One inference runs at a time: the next decision is
-taken at tick k+d, or later if this inference has not finished. With inference-time jitter,
+taken at tick k+d, or later if this inference has not finished; the planner node's
+``DecisionSchedule`` decides when, here and there alike. With inference-time jitter,
 a plan that takes longer than d periods arrives late: the ticks it misses play the previous
 plan's tail, then the fallback (0 V), and its own actions for past ticks are dropped, exactly
 what the ROS executor does with the same ActionBuffer.
@@ -18,6 +19,7 @@ from typing import Callable, Protocol
 import numpy as np
 
 from rthcp_core.action_buffer import ActionBuffer
+from rthcp_core.ros_logic import DecisionSchedule
 from rthcp_core.validation import require_finite
 
 #: plan_id of the hold plan that covers the first d ticks of an episode (robot at rest, 0 V)
@@ -46,6 +48,7 @@ class EpisodeResult:
     states: np.ndarray            # (steps + 1, 4) measured states
     actions: np.ndarray           # (steps,) executed normalised actions
     rewards: np.ndarray           # (steps,)
+    late_decisions: int = 0       # decisions taken after their tick (the previous one ran on)
 
 
 class DelayMDPRunner:
@@ -64,7 +67,7 @@ class DelayMDPRunner:
         self.fallback_action = fallback_action
 
     def _arrival_tick(self, decided_tick: int) -> int:
-        """First tick whose sample time is at or after the plan's completion."""
+        """First tick whose sample time is at or after the plan's completion (> decided)."""
         if self.inference_time is None:
             return decided_tick + self.delay_steps    # always on time
         t_i = float(self.inference_time())
@@ -80,29 +83,25 @@ class DelayMDPRunner:
         buffer = ActionBuffer(fallback_action=self.fallback_action)
         buffer.submit(HOLD_PLAN_ID, 0, [self.fallback_action] * d, current_tick=0)
         states, actions, rewards = [np.asarray(obs, dtype=float)], [], []
+        # when to decide: the planner node's own rule (every d ticks, one inference at a
+        # time, a decision due while one runs is taken at the first tick after it arrives)
+        schedule = DecisionSchedule(d)
         in_flight: tuple[int, int, np.ndarray] | None = None   # (arrival, decided, actions)
-        next_decision = 0
-        decisions = 0
         terminated = truncated = False
         tick = 0
         while not (terminated or truncated):
             if in_flight is not None and in_flight[0] <= tick:
-                arrival, decided, plan = in_flight
+                _, decided, plan = in_flight
                 buffer.submit(decided, decided + d, plan, current_tick=tick)
                 in_flight = None
-            if in_flight is None and tick >= next_decision:
-                state = states[-1]
-                plan = np.asarray(self.controller.decide(state, buffer.pending(tick, d),
+                schedule.done()
+            if schedule.on_state(tick=tick):
+                plan = np.asarray(self.controller.decide(states[-1], buffer.pending(tick, d),
                                                          explore, start_tick=tick + d),
                                   dtype=float)
                 require_finite("plan actions", plan)
-                arrival = self._arrival_tick(tick)
-                decisions += 1
-                if arrival <= tick:
-                    buffer.submit(tick, tick + d, plan, current_tick=tick)
-                else:
-                    in_flight = (arrival, tick, plan)
-                next_decision = max(tick + d, arrival)
+                # never this tick: at the earliest the state of the next one finds it done
+                in_flight = (self._arrival_tick(tick), tick, plan)
             action, _ = buffer.pop(tick)
             obs, reward, terminated, truncated, _ = self.env.step(np.array([action],
                                                                   dtype=np.float32))
@@ -118,7 +117,8 @@ class DelayMDPRunner:
         stats = buffer.stats
         return EpisodeResult(
             episode_return=float(np.sum(rewards)), steps=tick, terminated=bool(terminated),
-            gaps=stats.gaps, late_plans=stats.late_plans, decisions=decisions,
+            gaps=stats.gaps, late_plans=stats.late_plans, decisions=schedule.decisions,
+            late_decisions=schedule.late,
             states=np.asarray(states), actions=np.asarray(actions),
             rewards=np.asarray(rewards))
 

@@ -19,10 +19,10 @@ import numpy as np
 import torch
 import yaml
 
-from rthcp_core.calibrate import calibrated_delay
+from rthcp_core.calibrate import calibrated_delay, decision_times
 from rthcp_core.checkpoint import latest_checkpoint, load_checkpoint, save_checkpoint
 from rthcp_core.config import ConfigError, RunConfig, from_dict, to_dict
-from rthcp_core.controllers import RTHCPController, TD3Controller
+from rthcp_core.controllers import make_controller
 from rthcp_core.metrics import episode_metrics, report_json, summarise
 from rthcp_core.planner import HybridPlanner
 from rthcp_core.plots import learning_curve, trajectory
@@ -63,47 +63,31 @@ def build_agent(config: RunConfig, learner: Learner | None = None) -> Agent:
     """Learner + controller; d from the config, or calibrated from measured T_i."""
     torch.set_num_threads(config.torch_threads)
     learner = learner or Learner(config)
-    rng = np.random.default_rng(config.seed + 3)
     step_ref = {"step": 0}
-    noise = lambda: learner.exploration_std(step_ref["step"])  # noqa: E731
-    planner = None
+    controller = make_controller(config, learner.model, learner.agent,
+                                 training_step=lambda: step_ref["step"])
+    planner = controller.planner
+    controller.warmup(max(config.delay_steps, 1))
     times: list = []
-    if config.algorithm == "rthcp":
-        planner = HybridPlanner(learner.model, learner.agent, config.planner, config.task,
-                                seed=config.seed + 4)
-        planner.warmup(max(config.delay_steps, 1))
-        controller = RTHCPController(planner, noise, rng)
-    else:
-        controller = TD3Controller(learner.agent, noise, rng)
     pending_steps = max(config.delay_steps, 1)
+
+    def measure_times() -> list:
+        return decision_times(controller, n=100, pending_steps=pending_steps, warmup=10,
+                              seed=config.seed)
     if config.inference_jitter and config.delay_steps > 0:
-        times = decision_times(controller, n=100, pending_steps=pending_steps)
+        times = measure_times()
     delay = config.delay_steps
     if delay == 0:
         def measure() -> dict:
-            times[:] = decision_times(controller, n=100, pending_steps=pending_steps)
+            times[:] = measure_times()
             return {"p99_ms": float(np.percentile(times, 99)) * 1e3}
         # the same rule as the planner node: re-measured if one stall sets d past H^p
         # (TD3's "plan" is one action)
         horizon = config.planner.horizon if planner is not None else 1
         delay, _ = calibrated_delay(measure, horizon, config.task.period_s)
-        if planner is not None and delay != pending_steps:
-            planner.warmup(delay)    # compiled for this d now, not inside the first episode
+        if delay != pending_steps:
+            controller.warmup(delay)   # compiled for this d now, not inside the first episode
     return Agent(learner, controller, planner, delay, times, step_ref)
-
-
-def decision_times(controller, n: int, pending_steps: int, seed: int = 0) -> list:
-    """Measured T_i (s) of ``n`` decisions from random states: what d and jitter come from."""
-    rng = np.random.default_rng(seed)
-    states = rng.uniform(-1.0, 1.0, size=(n + 10, 4)) * np.array([0.5, np.pi, 5.0, 10.0])
-    pending = [0.0] * pending_steps
-    times = []
-    for i, state in enumerate(states):
-        start = time.perf_counter()
-        controller.decide(state, pending, explore=False)
-        if i >= 10:
-            times.append(time.perf_counter() - start)
-    return times
 
 
 def make_runner(config: RunConfig, agent: Agent, env, seed: int) -> DelayMDPRunner:
@@ -186,9 +170,11 @@ def train(config: RunConfig, output_dir: str | Path, progress: bool = True,
     while True:
         step = counter["step"]
         finished = step >= sched.total_steps
-        # the last row always evaluates the final policy (summary's final_eval_return)
+        # the last row always evaluates the final policy (summary's final_eval_return),
+        # with final_eval_episodes episodes
         if step >= next_eval or (finished and rows and rows[-1]["step"] != step):
-            results = evaluate_episodes(config, agent, sched.eval_episodes,
+            episodes = sched.final_eval_episodes if finished else sched.eval_episodes
+            results = evaluate_episodes(config, agent, episodes,
                                         seed=10_000 + 97 * len(rows))
             rows.append(_row(step, episode, time.perf_counter() - t0, results, train_return,
                              agent.delay_steps))
@@ -216,8 +202,8 @@ def train(config: RunConfig, output_dir: str | Path, progress: bool = True,
                                     on_transition=on_transition, on_step=on_step)
         episode += 1
         train_return = result.episode_return
-        if learner.between_episodes(counter["step"]) and agent.planner is not None:
-            agent.planner.set_networks(learner.model, learner.agent)
+        if learner.between_episodes(counter["step"]):
+            agent.controller.set_networks(learner.model, learner.agent)
         if bar is not None:
             bar.set_postfix(eval=f"{rows[-1]['eval_return_mean']:.0f}" if rows else "-",
                             last=f"{train_return:.0f}", d=agent.delay_steps)

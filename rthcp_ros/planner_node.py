@@ -40,7 +40,7 @@ from trajectory_msgs.msg import JointTrajectory, JointTrajectoryPoint
 
 from rthcp_core.checkpoint import CheckpointError, load_checkpoint
 from rthcp_core.config import ConfigError
-from rthcp_core.controllers import RTHCPController, TD3Controller
+from rthcp_core.controllers import make_controller
 from rthcp_core.model import make_model
 from rthcp_core.planner import HybridPlanner
 from rthcp_core.ros_logic import DecisionJob, PlannerLogic, PlannerParams, Rolling, \
@@ -85,17 +85,11 @@ class PlannerNode(Node):
         else:
             model = make_model(run.model, run.physics, run.task, seed=run.seed)
             agent = TD3Agent(run.td3, run.seed)
-        self.agent = agent
         self.train_ticks = 0                 # training-episode states seen (noise schedule)
-        rng = np.random.default_rng(run.seed + 3)
-        noise = lambda: self.agent.exploration_std(  # noqa: E731
-            max(self.train_ticks, self.learner_step))
-        self.hybrid: HybridPlanner | None = None
-        if run.algorithm == "rthcp":
-            self.hybrid = HybridPlanner(model, agent, run.planner, run.task, seed=run.seed + 4)
-            self.controller = RTHCPController(self.hybrid, noise, rng)
-        else:
-            self.controller = TD3Controller(agent, noise, rng)
+        # the noise schedule goes on from the learner's step, or from the states seen here
+        self.controller = make_controller(
+            run, model, agent, training_step=lambda: max(self.train_ticks, self.learner_step))
+        self.hybrid: HybridPlanner | None = self.controller.planner
         self.plan_times_ms = Rolling()
         self.delay_steps = self._choose_delay()
         self._warm_up()
@@ -141,15 +135,15 @@ class PlannerNode(Node):
         if run.delay_steps > 0:             # RunConfig refuses d > planner.horizon
             self.get_logger().info(f"d = {run.delay_steps} (fixed by delay_steps)")
             return run.delay_steps
-        from rthcp_core.calibrate import calibrated_delay, format_table, measure_inference_time
+        from rthcp_core.calibrate import calibrated_delay, decision_times, format_table, \
+            table_row
         cfg = run.planner
         margin = self.params.calibration_margin
 
         def measure() -> dict:
-            (row,) = measure_inference_time(self.hybrid, horizons=(cfg.horizon,),
-                                            n=self.params.calibration_plans,
-                                            period_s=self.period_s, pending_steps=2,
-                                            warmup=5, seed=run.seed)
+            times = decision_times(self.controller, n=self.params.calibration_plans,
+                                   pending_steps=2, warmup=5, seed=run.seed)
+            row = table_row(times, cfg.horizon, self.period_s)
             self.get_logger().info(
                 f"calibration (Table I), P={cfg.population} I={cfg.iterations} "
                 f"threads={cfg.threads} dtype={cfg.dtype}, {row['n']} plans:\n"
@@ -165,12 +159,8 @@ class PlannerNode(Node):
     def _warm_up(self, plans: int = 10) -> None:
         """Throw-away decisions before subscribing: torch's first calls are several times
         slower, and a slow first plan on the live graph would be a gap."""
-        state = np.zeros(4)
         for _ in range(plans):
-            if self.hybrid is not None:
-                self.hybrid.warmup(self.delay_steps)
-            else:
-                self.agent.act(state, 0.0, np.random.default_rng(0))
+            self.controller.warmup(self.delay_steps)
 
     # ---------------------------------------------------------------- callbacks
 
@@ -238,11 +228,7 @@ class PlannerNode(Node):
         if staged is None:
             return
         model, agent, version, step, path = staged
-        if self.hybrid is not None:
-            self.hybrid.set_networks(model, agent)
-        else:
-            self.controller.agent = agent
-        self.agent = agent
+        self.controller.set_networks(model, agent)
         self.version, self.learner_step = version, step
         self.swaps += 1
         self.get_logger().info(f"planning with checkpoint version {version} ({path})")
@@ -276,8 +262,7 @@ class PlannerNode(Node):
             return
         if decision.generation != self._planned_generation:   # a new episode: no warm start
             self._planned_generation = decision.generation
-            if self.hybrid is not None:
-                self.hybrid.reset()
+            self.controller.reset()
         t0 = time.perf_counter()
         actions = np.asarray(self.controller.decide(job.state, pending, self.explore,
                                                     start_tick=decision.tick + d),
@@ -310,9 +295,7 @@ class PlannerNode(Node):
                 "late_decisions": self.schedule.late,
                 "decision_failures": self.decision_failures,
                 "explore": self.explore, "active": self.logic.in_episode,
-                "noise_std": (self.agent.exploration_std(max(self.train_ticks,
-                                                             self.learner_step))
-                              if self.explore else 0.0),
+                "noise_std": self.controller.noise_std() if self.explore else 0.0,
                 "checkpoint_version": self.version, "swaps": self.swaps,
                 "swap_failures": self.swap_failures,
                 "checkpoint_load_ms_max": self.load_ms.max(),

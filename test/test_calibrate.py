@@ -6,8 +6,8 @@ import json
 import numpy as np
 import pytest
 
-from rthcp_core.calibrate import (bench_plan, calibrated_delay, format_table, he_min,
-                                  measure_inference_time)
+from rthcp_core.calibrate import (bench_plan, calibrated_delay, decision_times, format_table,
+                                  he_min, measure_inference_time, table_row)
 from rthcp_core.config import ConfigError, FurutaParams, ModelConfig, PlannerConfig, TaskConfig, TD3Config
 from rthcp_core.model import make_model
 from rthcp_core.planner import HybridPlanner
@@ -242,3 +242,55 @@ def test_calibration_accepts_d_equal_to_the_horizon_and_pauses_between_attempts(
 def test_refusal_names_the_smallest_d_of_all_attempts():
     with pytest.raises(ConfigError, match=r"calibrated d = 7 in all 3"):
         calibrated_delay(_measurements(130.0, 300.0, 200.0), horizon=5, period_s=0.02)
+
+
+class _ScriptedController:
+    """A controller (decide / reset) on the scripted clock: what the trainer and node time."""
+
+    def __init__(self, clock: _Clock, warmup: int, plan_ms) -> None:
+        self.planner = _ScriptedPlanner(clock, warmup, plan_ms)
+        self.explore, self.resets = [], 0
+
+    def decide(self, state, pending, explore):
+        self.explore.append(explore)
+        self.planner.plan(state, pending)
+
+    def reset(self) -> None:
+        self.resets += 1
+
+
+def test_decision_times_is_the_timing_loop_of_table_one(monkeypatch) -> None:
+    """The trainer's and the planner node's T_i (decision_times on their controller) and a
+    Table I row time the same decisions: same plan inputs for a seed, warm-up untimed."""
+    from rthcp_core import calibrate
+    clock = _Clock()
+    monkeypatch.setattr(calibrate, "time", clock)
+    controller = _ScriptedController(clock, 5, _PLAN_MS)
+    times = decision_times(controller, n=100, pending_steps=3, warmup=5, seed=1)
+    assert times == pytest.approx([ms / 1e3 for ms in _PLAN_MS])
+    assert set(controller.explore) == {False}                     # never explores
+    assert set(controller.planner.pending_sizes) == {3}
+    assert controller.resets == 1          # no warm start from a random state is left over
+    planner = _ScriptedPlanner(clock, 5, _PLAN_MS)
+    (row,) = measure_inference_time(lambda h: planner, horizons=(4,), n=100, pending_steps=3,
+                                    warmup=5, seed=1)
+    assert planner.states == controller.planner.states
+    expected = table_row(times, 4, 0.02)
+    assert row.keys() == expected.keys()
+    assert row == pytest.approx(expected)            # the scripted clock's float sums differ
+    assert row["n"] == 100 and row["he_min"] == 3 and not row["update_included"]
+    updates = []
+    timed = decision_times(_ScriptedController(clock, 0, [1.0] * 4), n=4, pending_steps=0,
+                           warmup=0, update=lambda: updates.append(clock.advance(2.0)))
+    assert timed == pytest.approx([0.003] * 4) and len(updates) == 4
+
+
+@pytest.mark.parametrize("kwargs, name", [({"n": 0}, "n = 0"), ({"warmup": -1}, "warmup = -1"),
+                                          ({"pending_steps": -2}, "pending_steps = -2"),
+                                          ({"n": True}, "n = True")])
+def test_decision_times_refuses_bad_counts_naming_them(kwargs, name) -> None:
+    args = {"n": 2, "pending_steps": 1, **kwargs}
+    with pytest.raises(InvalidInput, match=name):
+        decision_times(_ScriptedController(_Clock(), 0, [1.0] * 2), **args)
+    with pytest.raises(InvalidInput, match="times_s: empty"):
+        table_row([], 4, 0.02)

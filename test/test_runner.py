@@ -1,4 +1,6 @@
 """Delay-MDP runner: d-step bookkeeping, late plans and the hold plan, on the real twin."""
+import math
+
 import numpy as np
 import pytest
 
@@ -86,6 +88,8 @@ def test_late_plan_is_covered_by_the_previous_tail():
     # decisions at ticks 0, 2, 6, 8, 12...: each plan's actions start at its tick + d, so
     # the planner can align its warm start (shift 2, then 4 after each late plan)
     assert controller.start_ticks[:6] == [2, 4, 8, 10, 14, 16]
+    # the decisions at 6, 12, ... were due at 4, 10, ...: late, as the planner node counts
+    assert result.late_decisions == result.decisions // 2
 
 
 def test_plan_later_than_its_predecessors_tail_plays_fallback_and_counts_gaps():
@@ -153,3 +157,30 @@ def test_a_non_finite_plan_is_refused_naming_it():
         DelayMDPRunner(env, NaNController(), 1, TASK.period_s).run_episode(False, seed=0)
     with pytest.raises(InvalidInput, match="inference-time samples"):
         empirical_inference_time([0.01, float("nan")], np.random.default_rng(0))
+
+
+@pytest.mark.parametrize("delay", [1, 2, 3, 5])
+def test_decisions_follow_one_inference_at_a_time_every_d_ticks(delay):
+    """The runner decides with the planner node's DecisionSchedule; whatever the inference
+    times, that is: the next decision at max(k + d, the tick the plan arrives at), and late
+    exactly when the plan arrived after k + d."""
+    rng = np.random.default_rng(delay)
+    drawn = []
+
+    def inference_time():
+        drawn.append(float(rng.lognormal(math.log(0.02 * delay), 0.8)))
+        return drawn[-1]
+
+    controller, result = _run(delay, inference_time=inference_time)
+    decided = [tick - delay for tick in controller.start_ticks]
+    expected, late, k = [0], [], 0
+    for t_i in drawn:
+        arrival = k + max(1, math.ceil(t_i / TASK.period_s - 1e-9))
+        late.append(arrival > k + delay)       # the next decision waits for this plan
+        k = max(k + delay, arrival)
+        expected.append(k)
+    assert len(drawn) == result.decisions == len(decided)
+    assert decided == expected[:-1] and expected[-1] >= result.steps
+    # the last plan's successor falls past the episode's end: no decision, late or not
+    assert result.late_decisions == sum(late[:-1])
+    assert sum(late) > 0 and result.late_plans > 0     # draws did run past d periods

@@ -21,7 +21,8 @@ SMOKE = RunConfig(
     schedule=ScheduleConfig(total_steps=1500, learning_starts=500, model_fit_first=500,
                             model_fit_every=500, imagination_every=500,
                             imagination_rollouts=128, imagination_updates=100,
-                            eval_every=1500, eval_episodes=2, checkpoint_every=1000))
+                            eval_every=1500, eval_episodes=2, final_eval_episodes=2,
+                            checkpoint_every=1000))
 
 
 def _random_policy_return(config: RunConfig, episodes: int = 3) -> float:
@@ -104,7 +105,7 @@ TINY = RunConfig(
     algorithm="td3", seed=0, delay_steps=1, task=TaskConfig(episode_steps=50),
     td3=TD3Config(hidden_sizes=[16, 16], batch_size=32),
     schedule=ScheduleConfig(total_steps=300, learning_starts=64, eval_every=100,
-                            eval_episodes=1, checkpoint_every=200))
+                            eval_episodes=1, final_eval_episodes=2, checkpoint_every=200))
 
 
 def _eval_steps(out):
@@ -128,11 +129,11 @@ def test_resume_drops_evaluations_newer_than_the_checkpoint(tmp_path):
 
 def test_resumed_exploration_noise_continues_its_decay(tmp_path, monkeypatch):
     """The exploration schedule reads the training step; after a resume it started at 0."""
-    from rthcp_core.schedule import Learner
+    from rthcp_core.td3 import TD3Agent
     first = train(TINY, tmp_path, progress=False)
     seen = []
-    original = Learner.exploration_std
-    monkeypatch.setattr(Learner, "exploration_std",
+    original = TD3Agent.exploration_std
+    monkeypatch.setattr(TD3Agent, "exploration_std",
                         lambda self, step: seen.append(step) or original(self, step))
     longer = dataclasses.replace(TINY, schedule=dataclasses.replace(TINY.schedule,
                                                                     total_steps=400))
@@ -281,3 +282,43 @@ def test_resuming_into_another_experiment_is_refused(tmp_path):
     longer = dataclasses.replace(TINY, schedule=dataclasses.replace(
         TINY.schedule, total_steps=400, eval_every=50, checkpoint_every=100))
     assert train(longer, tmp_path, progress=False)["steps"] >= 400
+
+
+def test_the_final_row_evaluates_final_eval_episodes_the_others_eval_episodes(tmp_path,
+                                                                             monkeypatch):
+    from rthcp_core import trainer
+    asked = []
+    original = trainer.evaluate_episodes
+    monkeypatch.setattr(trainer, "evaluate_episodes", lambda config, agent, episodes, seed:
+                        asked.append(episodes) or original(config, agent, episodes, seed))
+    config = dataclasses.replace(TINY, schedule=dataclasses.replace(
+        TINY.schedule, total_steps=150, final_eval_episodes=3))
+    train(config, tmp_path, progress=False)
+    assert asked == [1] * (len(_eval_steps(tmp_path)) - 1) + [3] and len(asked) >= 3
+
+
+@pytest.mark.parametrize("config", [TINY, TINY_RTHCP], ids=["td3", "rthcp"])
+def test_build_agent_wires_make_controller_and_times_with_decision_times(config,
+                                                                         monkeypatch):
+    """The trainer's controller and T_i come from the code the planner node uses:
+    controllers.make_controller (seeds, branch) and calibrate.decision_times."""
+    from rthcp_core import calibrate, trainer
+    from rthcp_core.controllers import make_controller
+    timed = []
+    monkeypatch.setattr(trainer, "decision_times", lambda controller, **kwargs:
+                        timed.append(kwargs) or calibrate.decision_times(controller, **kwargs))
+    jittered = dataclasses.replace(config, seed=3, inference_jitter=True)
+    agent = trainer.build_agent(jittered)
+    assert timed == [{"n": 100, "pending_steps": 1, "warmup": 10, "seed": 3}]
+    assert len(agent.plan_times_s) == 100 and agent.delay_steps == 1
+    reference = make_controller(jittered, agent.learner.model, agent.learner.agent, lambda: 0)
+    assert type(agent.controller) is type(reference)
+    # timing explores nothing: the exploration stream is still where make_controller seeded it
+    assert agent.controller.rng.bit_generator.state == reference.rng.bit_generator.state
+    assert (agent.planner is None) == (config.algorithm == "td3")
+    if agent.planner is not None:
+        assert agent.planner is agent.controller.planner
+        assert agent.planner.seed == reference.planner.seed
+    agent.step_ref["step"] = 10_000
+    assert agent.controller.noise_std() == pytest.approx(
+        agent.learner.agent.exploration_std(10_000))
