@@ -57,11 +57,14 @@ def test_graph_runs_records_and_swaps_weights_without_gaps(graph, probe, tmp_pat
     assert executor["gaps"] == 0 or (stalled and executor["gaps"] <= 0.02 * executor["played"]), \
         (bridge["jitter_ms_max"], executor)
     assert executor["plans_refused"] == 0 and executor["states_refused"] == 0
-    assert executor["played"] > 0.8 * RUN_S / 0.02, executor
+    # a stall that long also costs ticks: the bridge restarts its schedule after 0.1 s
+    assert executor["played"] > 0.8 * RUN_S / 0.02 or stalled, (bridge["jitter_ms_max"],
+                                                                 executor)
     assert planner["swaps"] == 1 and planner["checkpoint_version"] == 5, planner
     assert planner["decision_failures"] == 0, planner
     assert planner["decisions"] > RUN_S / 0.02 / (planner["d"] + 2), planner
-    assert bridge["ticks"] > 0.8 * RUN_S / 0.02 and bridge["episodes_done"] >= 2, bridge
+    assert bridge["ticks"] > 0.8 * RUN_S / 0.02 or stalled, bridge
+    assert bridge["episodes_done"] >= 2, bridge
     # a command timeout at most before the start, or when the machine stalled the executor
     assert bridge["trips"].get("command_timeout", 0) <= 1 or stalled, bridge
 
@@ -98,7 +101,7 @@ def test_killing_the_planner_makes_the_executor_send_zero_and_count_gaps(graph, 
     assert probe.wait_for(lambda: _armed(probe), 90, graph), graph.procs["executor"].log()[-2000:]
     time.sleep(2.0)
     before = probe.diag("executor", "gaps") or 0
-    assert before <= 5, before      # none while planning (a stalled VM may cost a few)
+    played_before = probe.diag("executor", "played") or 0
     graph.kill("planner")
     killed = time.monotonic()
     time.sleep(3.0)
@@ -108,5 +111,11 @@ def test_killing_the_planner_makes_the_executor_send_zero_and_count_gaps(graph, 
     assert probe.wait_for(lambda: (probe.diag("executor", "gaps") or 0) > before + 50, 5)
     executor = graph.stop("executor")
     bridge = graph.stop("bridge")
+    # none while planning, unless the machine stalled a process past a tick or the plans
+    # past their d = 2 ticks of cover (measured as in the test above; the plan latency is
+    # of the planning phase only, the bridge's jitter of the whole run)
+    stalled = bridge["jitter_ms_max"] > 20.0 or executor["plan_latency_ms_p99"] > 20.0 * 2
+    assert before == 0 or (stalled and before <= max(5, 0.02 * played_before)), \
+        (before, played_before, bridge["jitter_ms_max"], executor["plan_latency_ms_p99"])
     assert executor["gaps"] >= 100 and executor["max_consecutive_gaps"] >= 100, executor
     assert bridge["safety_tripped"] == "none", bridge

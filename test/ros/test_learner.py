@@ -81,8 +81,11 @@ def test_learner_skips_a_damaged_split_recovers_a_crash_left_one_and_resumes(gra
     ckpts = tmp_path / "ckpt"
     args = (f"bag_dir:={bags}", f"checkpoint_dir:={ckpts}", *SMALL)
 
+    # the planner runs the learner's network sizes: a checkpoint of other sizes is no
+    # network it can plan with
     graph.start("planner", "delay_steps:=1", "planner.torch_compile:=false",
-                "planner.population:=50", "planner.policy_samples:=5", "planner.elites:=5")
+                "planner.population:=50", "planner.policy_samples:=5", "planner.elites:=5",
+                SMALL[0])
     graph.start("learner", *args)
     assert graph.wait_log("learner", "skipping damaged bag file"), \
         graph.procs["learner"].log()[-3000:]
