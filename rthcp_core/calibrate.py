@@ -277,6 +277,8 @@ def bench_plan(cfg: PlannerConfig | None = None, *, task: TaskConfig | None = No
         "policy_samples": cfg.policy_samples, "iterations": cfg.iterations,
         "horizon": cfg.horizon, "elites": cfg.elites, "pending_steps": pending_steps,
         "hidden_sizes": list((td3_cfg or TD3Config()).hidden_sizes),
-        "torch_compile": cfg.torch_compile, "warmup_s": compile_s, "n": n,
+        # what ran: a compile that failed fell back to eager, which the figures then are
+        "torch_compile": planner.compiled, "compile_error": planner.compile_error,
+        "warmup_s": compile_s, "n": n,
         "torch": torch.__version__, "machine": platform.processor() or platform.machine(),
     }

@@ -1,6 +1,7 @@
 """Calibration: the H_e,min formula and the shape of the inference-time table / bench dict."""
 from __future__ import annotations
 
+import dataclasses
 import json
 
 import numpy as np
@@ -140,6 +141,8 @@ _PLAN_MS = [10.0] * 47 + [45.0] * 5 + [10.0] * 47 + [150.0]
 
 
 class _ScriptedPlanner:
+    compiled, compile_error = False, None
+
     def __init__(self, clock: _Clock, warmup: int, plan_ms) -> None:
         self.clock, self.warmup_plans, self.plan_ms = clock, warmup, list(plan_ms)
         self.warmed, self.pending_sizes, self.states, self.calls = [], [], [], 0
@@ -294,3 +297,20 @@ def test_decision_times_refuses_bad_counts_naming_them(kwargs, name) -> None:
         decision_times(_ScriptedController(_Clock(), 0, [1.0] * 2), **args)
     with pytest.raises(InvalidInput, match="times_s: empty"):
         table_row([], 4, 0.02)
+
+
+def test_bench_plan_reports_an_eager_fallback_not_the_compile_it_asked_for(monkeypatch) -> None:
+    """A compile that fails falls back to eager planning: the figures are eager ones, so the
+    JSON must not say torch_compile true."""
+    import rthcp_core.planner as planner_module
+
+    def broken_kernel():
+        def kernel(*args, **kwargs):
+            raise RuntimeError("no C++ compiler")
+        return kernel
+
+    monkeypatch.setattr(planner_module, "compiled_kernel", broken_kernel)
+    cfg = dataclasses.replace(TINY, torch_compile=True)
+    out = bench_plan(cfg, td3_cfg=TINY_NETS, n=3, warmup=1)
+    assert out["torch_compile"] is False
+    assert "no C++ compiler" in out["compile_error"]
