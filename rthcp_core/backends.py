@@ -107,7 +107,8 @@ class DeviceClock:
 # --------------------------------------------------------------------------- simulator
 
 class SimBackend:
-    """The simulated twin, one ``env.step`` per ``read`` (the bridge's timer paces it)."""
+    """The simulated twin, one ``env.step`` per ``read`` (the bridge's tick thread paces it,
+    sleeping until each tick's slot)."""
 
     def __init__(self, env=None, config: RunConfig | None = None, seed: int | None = 0):
         if env is None:
