@@ -17,7 +17,8 @@ bridge:
     safety:
       max_voltage_v: 4.0      # |command| above this is refused (over_voltage: zero) or clamped
       over_voltage: zero
-      rotor_limit_rad: 1.9    # beyond: 0 V and the episode terminates
+      rotor_limit_rad: 2.0    # beyond: 0 V and the episode terminates; must be >= the task's limit, arccos(task.rotor_limit_cos) = 1.98
+      rotor_rearm_rad: 1.5    # the trip clears once the rotor is back within this
       command_timeout_ticks: 2  # no command for more than 2 ticks: 0 V
     serial:
       port: /dev/ttyACM0      # backend: serial only

@@ -1,7 +1,8 @@
 """What the bridge drives: one small interface over the simulated twin and the serial robot.
 
-``Backend`` is the narrow hardware interface (read a state, write a voltage); ``SafeBackend``
-puts any backend behind the one ``SafetyLayer``, which is what the bridge node ticks.
+``Backend`` is the narrow hardware interface (read a state, write a voltage); the bridge
+drives it through ``bridge_logic.BridgeLogic``, which puts every backend behind the one
+``SafetyLayer`` and decides each tick's voltage.
 ``SerialBackend`` speaks the protocol of the README to the firmware: handshake, Config push,
 streaming States mapped to angles and filtered velocities, sequence-gap accounting, and
 reconnection with backoff when the port vanishes. Every way out of it commands 0 V first.
@@ -16,13 +17,12 @@ import time
 import weakref
 from collections import Counter, deque
 from dataclasses import dataclass
-from typing import Any, Callable, NamedTuple, Protocol, runtime_checkable
+from typing import Any, Callable, Protocol, runtime_checkable
 
 import numpy as np
 
 from rthcp_core import protocol as proto
 from rthcp_core.config import RunConfig, SerialConfig
-from rthcp_core.safety import SafetyLayer
 from rthcp_core.sensing import Encoder, VelocityFilter
 from rthcp_core.validation import InvalidInput, require_finite
 
@@ -161,68 +161,6 @@ class SimBackend:
         now = time.monotonic()
         return Sample(seq, seq * self.period_s, now, now, np.array(obs[:2], dtype=float),
                       np.array(obs[2:], dtype=float), applied_v, 0)
-
-
-# --------------------------------------------------------------------------- safety glue
-
-class Tick(NamedTuple):
-    sample: Sample
-    trip: str | None           # latched trip: the episode must end
-    voltage_v: float           # what was written to the device this tick
-    reason: str | None         # why it differs from the last command (None: it does not)
-
-
-class SafeBackend:
-    """Any backend behind the SafetyLayer: the bridge calls ``command`` and ``tick``.
-
-    ``tick`` reads one state, checks it, and writes the voltage the safety layer allows;
-    commands are timed out in device ticks. No state within the timeout: nothing is
-    written and the firmware watchdog takes over. ``command`` may come from another
-    thread (a subscription callback) than ``tick``.
-    """
-
-    def __init__(self, backend: Backend, safety: SafetyLayer | None = None):
-        self.backend = backend
-        self.safety = safety if safety is not None else SafetyLayer()
-        self._tick = 0
-        self._lock = threading.Lock()
-
-    def __enter__(self) -> "SafeBackend":
-        self.open()
-        return self
-
-    def __exit__(self, *exc) -> None:
-        self.close()
-
-    def open(self) -> None:
-        self.backend.open()
-
-    def close(self) -> None:
-        self.backend.close()
-
-    def reset(self, seed: int | None = None) -> bool:
-        with self._lock:
-            self.safety.clear_command()
-        return self.backend.reset(seed)
-
-    def command(self, voltage_v: float, homing: bool = False) -> tuple[float, str | None]:
-        with self._lock:
-            return self.safety.filter_command(voltage_v, self._tick, homing)
-
-    def tick(self, timeout_s: float) -> Tick | None:
-        sample = self.backend.read(timeout_s)
-        if sample is None:
-            return None
-        with self._lock:
-            self._tick = sample.seq
-            trip = self.safety.check_state(sample.angles_rad, sample.velocities_rad_s)
-            voltage_v, reason = self.safety.output(sample.seq)
-        self.backend.write(voltage_v)
-        return Tick(sample, trip, voltage_v, reason)
-
-    def diagnostics(self) -> dict[str, Any]:
-        return self.backend.diagnostics() | {"safety_trips": dict(self.safety.trips),
-                                             "safety_tripped": self.safety.tripped}
 
 
 # --------------------------------------------------------------------------- serial

@@ -273,7 +273,7 @@ class SafetyConfig:
 
     max_voltage_v: float = 4.0               # |command| above this is over-voltage
     over_voltage: str = "zero"               # "zero": refuse (0 V); "clamp": saturate at max
-    rotor_limit_rad: float = 1.9             # |theta| beyond this trips: 0 V, episode ends
+    rotor_limit_rad: float = 2.0             # |theta| beyond: 0 V, episode ends (>= task's limit)
     rotor_rearm_rad: float = 1.5             # the trip clears once |theta| is back below this
     rotor_velocity_limit_rad_s: float = 30.0     # |theta_dot| beyond this trips (swing-ups: ~13)
     pendulum_velocity_limit_rad_s: float = 50.0  # |alpha_dot| beyond this trips (swing-ups: ~17)

@@ -36,6 +36,11 @@ def terminated(state, task: TaskConfig):
     return xp.cos(state[..., 0]) < task.rotor_limit_cos
 
 
+def episode_seed(run_seed: int, episode: int) -> int:
+    """The seed of a run's episode ``episode`` (its reset draw), the same in every runner."""
+    return run_seed * 100_003 + episode
+
+
 def initial_state(rng: np.random.Generator, task: TaskConfig) -> np.ndarray:
     """Hanging at rest, each component uniform in +-reset_noise."""
     return rng.uniform(-task.reset_noise, task.reset_noise, size=4)

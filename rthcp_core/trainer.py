@@ -28,6 +28,7 @@ from rthcp_core.planner import HybridPlanner
 from rthcp_core.plots import learning_curve, trajectory
 from rthcp_core.runner import DelayMDPRunner, empirical_inference_time
 from rthcp_core.schedule import Learner
+from rthcp_core.task import episode_seed
 from rthcp_core.twin import make_env
 
 log = logging.getLogger(__name__)
@@ -198,7 +199,7 @@ def train(config: RunConfig, output_dir: str | Path, progress: bool = True,
             next_ckpt = _next_multiple(step, sched.checkpoint_every)
         if done:
             break
-        result = runner.run_episode(explore=True, seed=config.seed * 100_003 + episode,
+        result = runner.run_episode(explore=True, seed=episode_seed(config.seed, episode),
                                     on_transition=on_transition, on_step=on_step)
         episode += 1
         train_return = result.episode_return

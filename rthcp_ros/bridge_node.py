@@ -1,13 +1,15 @@
 """bridge: the pendulum (``backend: sim``, the twin; ``serial``, the robot) on the ROS graph.
 
-Every tick it reads one state, passes it through the rthcp_core SafetyLayer, publishes it on
-/furuta/joint_states (effort = the voltage held during the tick that just ended) and writes
-the voltage the safety layer allows. /furuta/command is written to the device on arrival (a
-command computed from state k is held from then until the next, the time model of the
-delay-MDP runner). Safety: clamp/refuse beyond V_max, rotor or velocity limit -> 0 V and the
-episode terminates, no command for more than ``safety.command_timeout_ticks`` -> 0 V. A tick
-that raises (a fatal DeviceError: firmware of another protocol version) -> 0 V, /diagnostics
-at ERROR with the error (``tick_error``), and the node ends with exit status 1.
+What each tick decides (the SafetyLayer, homing, the episodes, the voltage written) is
+``rthcp_core.bridge_logic.BridgeLogic``; this node times the ticks, stamps each state onto
+ROS time and publishes. Every tick one state is read and published on /furuta/joint_states
+(effort = the voltage held during the tick that just ended), and the voltage the safety layer
+allows is written. /furuta/command is written to the device on arrival (a command computed
+from state k is held from then until the next, the time model of the delay-MDP runner).
+Safety: clamp/refuse beyond V_max, rotor or velocity limit -> 0 V and the episode
+terminates, no command for more than ``safety.command_timeout_ticks`` -> 0 V. A
+tick that raises (a fatal DeviceError: firmware of another protocol version) -> 0 V,
+/diagnostics at ERROR with the error (``tick_error``), and the node ends with exit status 1.
 
 Ticks: ``sim`` steps the twin from a dedicated thread on a wall-clock schedule
 (time.monotonic, sleep until the next period; rclpy timers jitter by milliseconds under
@@ -28,6 +30,10 @@ its step limit or a /furuta/reset call; the next starts after the reset (the twi
 at rest; the robot runs HomingRoutine). A reset call while a reset is under way is ignored.
 Stopping the node (SIGINT, SIGTERM, a dead tick thread) ends the running episode with a
 truncated end record at its newest state.
+
+Threads: ``_lock`` serialises every call into BridgeLogic: the executor thread's command and
+reset callbacks, and the tick thread's steps of a tick (a serial read is made without it:
+it blocks, and SerialBackend is thread-safe). The lock is released while publishing.
 """
 from __future__ import annotations
 
@@ -42,12 +48,12 @@ from sensor_msgs.msg import JointState
 from std_msgs.msg import Float64MultiArray, String
 from std_srvs.srv import Trigger
 
-from rthcp_core import task as task_fn
 from rthcp_core.bag import EpisodeEvent, JointStateFrame
+from rthcp_core.bridge_logic import BridgeLogic
 from rthcp_core.config import ConfigError, SafetyConfig, SerialConfig
 from rthcp_core.ros_logic import JOINT_NAMES, BridgeParams, Rolling, TickJitter, \
     joint_state_fields
-from rthcp_core.safety import HomingRoutine, SafetyLayer
+from rthcp_core.task import episode_seed
 from rthcp_ros import common
 
 SUMMARY = "bridge: the Furuta pendulum (twin or robot) behind SafetyLayer, 50 Hz joint states."
@@ -66,23 +72,24 @@ class BridgeNode(Node):
         self.safety_config: SafetyConfig = extras["safety"]
         self.task = self.run.task
         self.period_s = self.task.period_s
-        if self.safety_config.max_voltage_v < self.task.max_voltage_v:
-            self.get_logger().warning(
-                f"safety.max_voltage_v {self.safety_config.max_voltage_v} V is below "
-                f"task.max_voltage_v {self.task.max_voltage_v} V: larger commands are refused")
-        self.safety = SafetyLayer(self.safety_config)
-        self.homing = HomingRoutine(self.safety_config, self.period_s)
-        if self.params.backend == "sim":
+        sim = self.params.backend == "sim"
+        if sim:
             from rthcp_core.backends import SimBackend
             from rthcp_core.twin import make_env
-            self.backend = SimBackend(env=make_env(self.run), seed=self._episode_seed(0))
+            backend = SimBackend(env=make_env(self.run), seed=episode_seed(self.run.seed, 0))
         else:
             from rthcp_core.backends import SerialBackend
             if extras["serial"].period_s != self.period_s:
                 # the device ticks at serial.period_s; everything downstream counts task ticks
                 raise ConfigError(f"serial.period_s = {extras['serial'].period_s!r}: must equal "
                                   f"task.period_s ({self.period_s}), the control period")
-            self.backend = SerialBackend(extras["serial"], self.safety_config.max_voltage_v)
+            backend = SerialBackend(extras["serial"], self.safety_config.max_voltage_v)
+        # refuses inconsistent limits (ConfigError) before the device is opened
+        self.logic = BridgeLogic(backend, self.task, self.safety_config, simulated=sim,
+                                 run_seed=self.run.seed, auto_reset=self.params.auto_reset,
+                                 max_episodes=self.params.max_episodes,
+                                 eval_every=self.params.eval_every, logger=self.get_logger())
+        self.safety = self.logic.safety
         try:
             self.backend.open()
         except Exception as err:  # noqa: BLE001 - DeviceError, OSError: say which parameter
@@ -90,27 +97,8 @@ class BridgeNode(Node):
                      else f"backend = {self.params.backend!r}")
             raise ConfigError(f"{where}: cannot open the device: {err}") from None
 
-        self._lock = threading.Lock()
+        self._lock = threading.Lock()          # held around every call into self.logic
         self._stop = threading.Event()
-        self._device_tick = 0                  # seq of the newest sample
-        self._written_v = 0.0                  # voltage held by the device right now
-        self._previous_applied_v = 0.0         # serial: the device's report of the last tick
-        self.tick = 0                          # joint states published
-        self.episode = 0                       # current (or next) episode number
-        self.episodes_done = 0
-        # start (next sample begins an episode) | episode | reset | homing | idle
-        self.phase = "start" if self.params.backend == "sim" else "reset"
-        self.episode_tick = 0
-        self.episode_return = 0.0
-        self.last_return = float("nan")
-        self._start_stamp_ns = 0
-        self._last_tick, self._last_stamp_ns = 0, 0   # newest episode state
-        self._reset_requested = False
-        self.commands_received = 0
-        self.commands_ignored = 0              # arrived outside an episode (homing, reset)
-        self.stale_ticks = 0                   # episode ticks stepped without a new command
-        self._fresh_command = False
-        self.read_timeouts = 0
         self.states_dropped_waiting = 0        # serial: read before the first tick, dropped
         self.schedule_restarts = 0             # sim: stalled past SIM_CATCH_UP_S
         self.tick_error = ""                   # why the tick thread died ("" = it did not)
@@ -148,8 +136,16 @@ class BridgeNode(Node):
                 best = (after - before, ros_ns - (before + after) // 2)
         return best[1]
 
-    def _episode_seed(self, episode: int) -> int:
-        return self.run.seed * 100_003 + episode
+    # state BridgeLogic holds, under the node's old names (test/ros/test_bridge_sim sets them)
+    backend = property(lambda self: self.logic.backend,
+                       lambda self, value: setattr(self.logic, "backend", value))
+    phase = property(lambda self: self.logic.phase,
+                     lambda self, value: setattr(self.logic, "phase", value))
+    episode = property(lambda self: self.logic.episode,
+                       lambda self, value: setattr(self.logic, "episode", value))
+    episode_tick = property(lambda self: self.logic.episode_tick)
+    _written_v = property(lambda self: self.logic.written_v,
+                          lambda self, value: setattr(self.logic, "written_v", value))
 
     # ---------------------------------------------------------------- callbacks
 
@@ -159,31 +155,16 @@ class BridgeNode(Node):
                                       "(expected 1, volts)", throttle_duration_sec=1.0)
             return
         with self._lock:
-            self.commands_received += 1
-            if self.phase != "episode":
-                self.commands_ignored += 1
-                return
-            voltage_v, _ = self.safety.filter_command(float(msg.data[0]), self._device_tick)
-            self.backend.write(voltage_v)
-            self._written_v = voltage_v
-            self._fresh_command = True
+            self.logic.command(float(msg.data[0]))
 
     def on_reset(self, request, response):
-        """Ends the running episode, or starts the next one when idle. While a reset is
-        under way (reset, homing, start) it is ignored: kept, it would end the next episode
-        at its first tick."""
+        """BridgeLogic.request_reset: ends the running episode, starts the next when idle,
+        ignored while a reset is under way."""
         with self._lock:
-            phase, episode = self.phase, self.episode
-            if phase in ("episode", "idle"):
-                self._reset_requested = True
+            reply = self.logic.request_reset()
         response.success = True
-        if phase == "episode":
-            response.message = f"episode {episode} ends at the next tick, then reset"
-        elif phase == "idle":
-            response.message = f"reset now, then episode {episode} starts"
-        else:
-            response.message = (f"ignored: a reset is already under way (phase {phase}); "
-                                f"episode {episode} starts when it is done")
+        response.message = reply.message
+        if not reply.accepted:
             self.get_logger().info(f"/furuta/reset {response.message}")
         return response
 
@@ -220,7 +201,7 @@ class BridgeNode(Node):
                 self._idle_wait(0.05)
             if sim:           # the twin's episode starts now, not at construction
                 with self._lock:
-                    self.backend.reset(self._episode_seed(0))
+                    self.logic.restart_backend()
         next_s = time.monotonic()
         while not self._stop.is_set():
             if sim:
@@ -254,22 +235,22 @@ class BridgeNode(Node):
 
     def _tick_once(self, timeout_s: float, wake_s: float | None,
                    slot_s: float | None = None) -> None:
-        """One tick. Sim: ``wake_s`` is when the thread woke, ``slot_s`` the tick's slot in
-        the 50 Hz schedule (default: the wake), which stamps the state."""
+        """One tick (BridgeLogic's module doc). Sim: ``wake_s`` is when the thread woke,
+        ``slot_s`` the tick's slot in the 50 Hz schedule (default: the wake), which stamps
+        the state."""
+        logic = self.logic
         with self._lock:
-            if self.phase == "reset" or (self._reset_requested and self.phase == "idle"):
-                self._begin_reset()
+            if logic.begin_tick():   # between episodes: follow NTP
+                self._ros_minus_monotonic_ns = self._clock_offset_ns()
         if wake_s is not None:
             # sim: read() steps the twin with the voltage written last; a command arriving
             # during the step (it runs outside the lock otherwise) must not be published as
             # the voltage of the step it missed
             with self._lock:
-                sample = self.backend.read(timeout_s)
-                stepped_v = self._written_v
+                sample = logic.read(timeout_s)
         else:
-            sample = self.backend.read(timeout_s)
+            sample = logic.read(timeout_s)
         if sample is None:
-            self.read_timeouts += 1
             return
         if wake_s is None:   # serial: the device's clock, mapped onto host time
             measured_s = sample.stamp_s
@@ -277,108 +258,24 @@ class BridgeNode(Node):
         else:   # sim: the tick's slot, when the twin "measured" (module doc)
             measured_s = wake_s if slot_s is None else slot_s
         stamp_ns = int(measured_s * 1e9) + self._ros_minus_monotonic_ns   # onto ROS time
-        state = sample.state
         with self._lock:
-            if self.params.backend == "sim":
-                applied_v = stepped_v
-            else:
-                applied_v, self._previous_applied_v = (self._previous_applied_v,
-                                                       sample.applied_voltage_v)
-            self._device_tick = sample.seq
-            if self.phase == "episode" and self.episode_tick >= 0:
-                self.stale_ticks += not self._fresh_command
-            self._fresh_command = False
-            trip = self.safety.check_state(sample.angles_rad, sample.velocities_rad_s)
-            events = self._advance_episode(state, applied_v, trip, stamp_ns)
-            if self.phase == "homing":
-                step = self.homing.step(sample.angles_rad, sample.velocities_rad_s)
-                self.safety.filter_command(step.voltage_v, sample.seq, homing=True)
-                if step.done:
-                    if not self.homing.succeeded:
-                        self.get_logger().warning(f"homing ended with {step.phase}")
-                    self.phase = "start"
-            voltage_v, _ = self.safety.output(sample.seq)
-            keep_alive = voltage_v == self._written_v and wake_s is None
-            if not keep_alive:              # a change (trip, timeout, homing) goes out first
-                self.backend.write(voltage_v)
-                self._written_v = voltage_v
-        for event in events[:1 if events and events[0].event == "start" else 0]:
-            self._publish_event(event)
-        self._publish_state(stamp_ns, state, applied_v)
+            outcome = logic.on_sample(sample, stamp_ns)
+        if outcome.start is not None:
+            self._publish_event(outcome.start)
+        self._publish_state(stamp_ns, sample.state, outcome.applied_v)
         if wake_s is None:
             self.rx_to_publish_ms.add((time.monotonic() - sample.host_time_s) * 1e3)
-        if keep_alive:
+        if outcome.keep_alive:
             with self._lock:                # a command may have arrived meanwhile: it wins
-                if self._written_v == voltage_v:
-                    self.backend.write(voltage_v)
-        for event in events:
-            if event.event == "end":
-                self._publish_event(event)
+                logic.keep_alive(outcome.voltage_v)
+        if outcome.end is not None:
+            self._publish_event(outcome.end)
         if wake_s is not None:
             self.work_ms.add((time.monotonic() - wake_s) * 1e3)
         if wake_s is None and sample.host_time_s - self._percentiles_at >= \
                 self.params.diagnostics_period_s:   # now, with the next State ~dt away
             self._percentiles_at = sample.host_time_s
             self._percentiles = self.percentiles()
-
-    def _begin_reset(self) -> None:
-        """Lock held. Sim: the twin restarts at rest; robot: HomingRoutine first."""
-        self._reset_requested = False
-        self._ros_minus_monotonic_ns = self._clock_offset_ns()   # follows NTP between episodes
-        self.safety.clear_command()
-        self.backend.write(0.0)
-        self._written_v = 0.0
-        if self.backend.reset(self._episode_seed(self.episode)):
-            self.phase = "start"
-        else:
-            self.homing.reset()
-            self.phase = "homing"
-
-    def _advance_episode(self, state, applied_v: float, trip: str | None,
-                         stamp_ns: int) -> list[EpisodeEvent]:
-        """Lock held. Episode bookkeeping for the sample about to be published."""
-        events: list[EpisodeEvent] = []
-        tick = self.tick
-        self.tick += 1
-        if self.phase == "start":
-            self.phase = "episode"
-            self.episode_tick = -1
-        if self.phase != "episode":
-            return events
-        self.episode_tick += 1
-        evaluation = self._is_evaluation(self.episode)
-        self._last_tick, self._last_stamp_ns = tick, stamp_ns   # for an end at shutdown
-        if self.episode_tick == 0:
-            self.episode_return = 0.0
-            self._start_stamp_ns = stamp_ns
-            events.append(EpisodeEvent("start", self.episode, tick, stamp_ns,
-                                       evaluation=evaluation))
-        else:
-            action = max(-1.0, min(1.0, applied_v / self.task.max_voltage_v))
-            self.episode_return += float(task_fn.reward(state, action))
-        terminated = trip is not None or bool(task_fn.terminated(state, self.task))
-        if terminated or self.episode_tick >= self.task.episode_steps or self._reset_requested:
-            cut_short = not terminated and self.episode_tick < self.task.episode_steps
-            events.append(EpisodeEvent("end", self.episode, tick, stamp_ns,
-                                       terminated=terminated, evaluation=evaluation,
-                                       truncated=cut_short))
-            self.last_return = self.episode_return
-            self.get_logger().info(
-                f"episode {self.episode} ({'eval' if evaluation else 'train'}) ended after "
-                f"{self.episode_tick} ticks: return {self.episode_return:.1f}"
-                + (f", terminated ({trip or 'rotor limit'})" if terminated else ""))
-            self.episode += 1
-            self.episodes_done += 1
-            more = self.params.max_episodes == 0 or self.episodes_done < self.params.max_episodes
-            if self._reset_requested or (self.params.auto_reset and more):
-                self.phase = "reset"
-            else:
-                self.phase = "idle"
-        return events
-
-    def _is_evaluation(self, episode: int) -> bool:
-        every = self.params.eval_every
-        return every > 0 and (episode + 1) % every == 0
 
     def _publish_state(self, stamp_ns: int, state, applied_v: float) -> None:
         """One JointState, published as CDR bytes packed in place (bag.JointStateFrame):
@@ -390,24 +287,17 @@ class BridgeNode(Node):
         self.episode_pub.publish(String(data=event.to_json()))
 
     def _end_running_episode(self, why: str) -> None:
-        """Publish the running episode's end record (truncated: not terminated) at its
-        newest state. Without it the learner would keep the episode open, and a restarted
-        bridge numbers episodes from 0 again."""
+        """Publish the running episode's end record (truncated) at its newest state
+        (BridgeLogic.end_running_episode), if one is running."""
         with self._lock:
-            if self.phase != "episode" or self.episode_tick < 0:
-                return
-            self.phase = "idle"
-            event = EpisodeEvent("end", self.episode, self._last_tick, self._last_stamp_ns,
-                                 truncated=True, evaluation=self._is_evaluation(self.episode))
-        self.get_logger().info(f"episode {self.episode} cut short after {self.episode_tick} "
-                               f"ticks ({why}): end record published, truncated")
-        self._publish_event(event)
+            event = self.logic.end_running_episode(why)
+        if event is not None:
+            self._publish_event(event)
 
     def _zero(self) -> None:
         try:
             with self._lock:
-                self.backend.write(0.0)
-                self._written_v = 0.0
+                self.logic.zero()
         except Exception:  # noqa: BLE001 - best effort on a failing device
             pass
 
@@ -429,17 +319,18 @@ class BridgeNode(Node):
     def values(self, fresh: bool = True) -> dict:
         """Everything /diagnostics and the SUMMARY report; ``fresh=False`` takes the
         percentiles the tick thread computed last (serial) instead of computing them."""
-        values = {"backend": self.params.backend, "ticks": self.tick, "phase": self.phase,
+        logic = self.logic
+        values = {"backend": self.params.backend, "ticks": logic.ticks, "phase": logic.phase,
                   "realtime": self.realtime,
-                  "episode": self.episode, "episodes_done": self.episodes_done,
-                  "last_return": self.last_return,
+                  "episode": logic.episode, "episodes_done": logic.episodes_done,
+                  "last_return": logic.last_return,
                   **(self.percentiles() if fresh or self._percentiles is None
                      else self._percentiles),
                   "overruns": self.jitter.overruns,
-                  "commands_received": self.commands_received,
-                  "commands_ignored": self.commands_ignored,
-                  "stale_ticks": self.stale_ticks,
-                  "read_timeouts": self.read_timeouts,
+                  "commands_received": logic.commands_received,
+                  "commands_ignored": logic.commands_ignored,
+                  "stale_ticks": logic.stale_ticks,
+                  "read_timeouts": logic.read_timeouts,
                   "states_dropped_waiting": self.states_dropped_waiting,
                   "schedule_restarts": self.schedule_restarts,
                   "tick_error": self.tick_error or "none",

@@ -1,6 +1,7 @@
-"""Backends without hardware: the simulator, the safety glue, clocks, filter, serial errors.
+"""Backends without hardware: the simulator, clocks, filter, serial errors.
 
-The serial backend against the firmware emulator over a pty is in test_emulator.py.
+The serial backend against the firmware emulator over a pty is in test_emulator.py; the
+safety layer in front of every backend (bridge_logic.BridgeLogic) in test_bridge_logic.py.
 """
 import math
 import threading
@@ -11,10 +12,8 @@ import numpy as np
 import pytest
 
 from rthcp_core import protocol as proto
-from rthcp_core.backends import (Backend, DeviceClock, DeviceError, SafeBackend, SerialBackend,
-                                 SimBackend)
-from rthcp_core.config import SafetyConfig, SerialConfig
-from rthcp_core.safety import COMMAND_TIMEOUT, OVER_VOLTAGE, ROTOR_LIMIT, SafetyLayer
+from rthcp_core.backends import Backend, DeviceClock, DeviceError, SerialBackend, SimBackend
+from rthcp_core.config import SerialConfig
 from rthcp_core.sensing import VelocityFilter
 from rthcp_core.validation import InvalidInput
 
@@ -57,39 +56,6 @@ def test_sim_backend_refuses_non_finite_voltages():
     sim.open()
     with pytest.raises(InvalidInput, match="voltage_v"):
         sim.write(math.nan)
-
-
-def test_safe_backend_zeroes_the_motor_at_the_rotor_limit_and_after_a_timeout():
-    bridge = SafeBackend(SimBackend(seed=0), SafetyLayer(SafetyConfig()))
-    bridge.open()
-    ticks = []
-    for _ in range(200):
-        bridge.command(-3.0)                          # push the rotor outwards
-        tick = bridge.tick(0.0)
-        ticks.append(tick)
-        if tick.trip:
-            break
-    assert ticks[-1].trip == ROTOR_LIMIT and ticks[-1].voltage_v == 0.0
-    assert ticks[-2].voltage_v == -3.0
-    after = [bridge.tick(0.0) for _ in range(3)]
-    assert all(t.voltage_v == 0.0 for t in after)
-    assert after[-1].sample.applied_voltage_v == pytest.approx(0.0, abs=1e-3)
-    assert bridge.diagnostics()["safety_trips"][ROTOR_LIMIT] == 1
-
-    bridge.reset(seed=0)
-    bridge.tick(0.0)
-    bridge.command(1.0)
-    written = [bridge.tick(0.0) for _ in range(4)]
-    assert [t.voltage_v for t in written] == [1.0, 1.0, 0.0, 0.0]
-    assert written[2].reason == COMMAND_TIMEOUT
-
-
-def test_safe_backend_refuses_over_voltage_to_zero():
-    bridge = SafeBackend(SimBackend(seed=0))
-    bridge.open()
-    bridge.tick(0.0)
-    assert bridge.command(9.0) == (0.0, OVER_VOLTAGE)
-    assert bridge.tick(0.0).voltage_v == 0.0
 
 
 def test_device_clock_tracks_the_least_delayed_offset_and_drift():
@@ -255,14 +221,19 @@ def test_a_device_that_rebooted_during_the_outage_lost_its_angle_references():
                                       proto.StatusFlag.CONFIGURED) for k in range(10)])
     second = ScriptedPort(_states(range(3, 8), t0_us=3 * 20_000))     # seq and clock restarted
     backend, opened = _scripted_backend([first, second])
-    safe = SafeBackend(backend)
-    with safe:
-        before = [safe.tick(0.5) for _ in range(10)]
-        assert before[-1].sample.angles_rad[0] == pytest.approx(1.5, abs=0.01)
+
+    def tick(timeout_s):
+        sample = backend.read(timeout_s)
+        if sample is not None:
+            backend.write(0.0)                      # a bridge's tick: 0 V, no command
+        return sample
+    with backend:
+        before = [tick(0.5) for _ in range(10)]
+        assert before[-1].angles_rad[0] == pytest.approx(1.5, abs=0.01)
         first.unplug()
         with pytest.raises(DeviceError, match=restarted("its tick count or clock went back")):
             while True:
-                safe.tick(0.05)
+                tick(0.05)
         diag = backend.diagnostics()
     assert diag["phase"] == "closed" and len(opened) == 2 and second.commands == [0]
     assert diag["missed_ticks"] == diag["outage_missed_ticks"] == 3

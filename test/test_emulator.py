@@ -15,12 +15,12 @@ import time
 import numpy as np
 import pytest
 
-from rthcp_core.backends import (DeviceError, ProtocolVersionError, SafeBackend,
-                                 SerialBackend)
-from rthcp_core.config import SafetyConfig, SerialConfig
+from rthcp_core.backends import DeviceError, ProtocolVersionError, SerialBackend
+from rthcp_core.bridge_logic import BridgeLogic
+from rthcp_core.config import SafetyConfig, SerialConfig, TaskConfig
 from rthcp_core.emulator import FaultInjection, FirmwareEmulator, main
 from rthcp_core.protocol import StatusFlag
-from rthcp_core.safety import OVER_VOLTAGE, ROTOR_LIMIT, HomingRoutine, SafetyLayer
+from rthcp_core.safety import OVER_VOLTAGE, ROTOR_LIMIT, VELOCITY_LIMIT
 from serial_helpers import stream
 
 # Real 50 Hz clocks over a pty: on a CPU-starved machine (two loaded cores) a deadline can
@@ -373,42 +373,63 @@ def test_corrupted_dropped_and_garbage_frames_are_survived_and_counted():
                for s in samples)                     # gaps do not fake velocity spikes
 
 
-def test_safety_trips_leave_zero_volts_on_the_device(emulator):
-    with SafeBackend(backend_for(emulator), SafetyLayer(SafetyConfig())) as bridge:
-        tick = bridge.tick(0.2)
-        assert bridge.command(9.0) == (0.0, OVER_VOLTAGE)
-        ticks = [bridge.tick(0.2) for _ in range(3)]
-        assert ticks[-1].sample.applied_voltage_v == 0.0
-        trip = None
-        for _ in range(150):                           # drive the rotor out to the limit
-            bridge.command(-3.0)
-            tick = bridge.tick(0.2)
-            if tick.trip:
-                trip = tick
-                break
-        assert trip is not None and trip.trip == ROTOR_LIMIT and trip.voltage_v == 0.0
-        for _ in range(3):
-            bridge.command(-3.0)                       # the policy keeps asking: refused
-            tick = bridge.tick(0.2)
-        assert tick.voltage_v == 0.0 and tick.sample.applied_voltage_v == 0.0
-        assert emulator.output_voltage_v == 0.0
+def bridge_logic_for(backend, config=None) -> BridgeLogic:
+    """What the serial bridge node ticks: a reset (homing) first, then one episode."""
+    return BridgeLogic(backend, TaskConfig(), config or SafetyConfig(), simulated=False,
+                       auto_reset=False)
+
+
+def tick_until(logic, done, n):
+    outcomes = []
+    for _ in range(n):
+        outcomes.append(logic.tick(0.2))
+        assert outcomes[-1] is not None, "no State within 0.2 s"
+        if done(outcomes[-1]):
+            break
+    return outcomes
+
+
+def test_safety_trips_leave_zero_volts_on_the_device():
+    # a trip ends the episode only where it comes before the task's termination (the rotor
+    # limit is at or past the task's): here a low rotor velocity limit
+    config = SafetyConfig(rotor_velocity_limit_rad_s=4.0)
+    with FirmwareEmulator(seed=0, initial_state=[0.0, 0.0, 0.0, 0.0]) as emu:
+        with backend_for(emu) as backend:
+            logic = bridge_logic_for(backend, config)
+            homed = tick_until(logic, lambda o: o.start is not None, 200)
+            assert homed[-1].start is not None and logic.phase == "episode"
+            assert logic.command(9.0) == (0.0, OVER_VOLTAGE)
+            ticks = [logic.tick(0.2) for _ in range(3)]
+            assert all(t.sample.applied_voltage_v == 0.0 for t in ticks)
+
+            def push_out(outcome):             # a command for the next tick, as a policy's
+                logic.command(-3.0)
+                return outcome.trip is not None
+            logic.command(-3.0)
+            driven = tick_until(logic, push_out, 150)
+            trip = driven[-1]
+            assert driven[-2].voltage_v == -3.0 and driven[-2].sample.applied_voltage_v == -3.0
+            assert trip.trip == VELOCITY_LIMIT and trip.voltage_v == 0.0
+            assert trip.end is not None and trip.end.terminated and logic.phase == "idle"
+            for _ in range(3):
+                assert logic.command(-3.0) is None     # the policy keeps asking: refused
+                tick = logic.tick(0.2)
+            assert tick.voltage_v == 0.0 and tick.sample.applied_voltage_v == 0.0
+            assert emu.output_voltage_v == 0.0
 
 
 def test_homing_through_the_safety_layer_brings_a_tripped_rotor_home():
     config = SafetyConfig()
-    with FirmwareEmulator(initial_state=[1.95, 0.2, 0.0, 0.0]) as emu:
-        with SafeBackend(backend_for(emu), SafetyLayer(config)) as bridge:
-            homing = HomingRoutine(config)
-            tick = bridge.tick(0.2)
-            assert tick.trip == ROTOR_LIMIT                    # starts beyond the limit
-            for _ in range(400):
-                step = homing.step(tick.sample.angles_rad, tick.sample.velocities_rad_s)
-                bridge.command(step.voltage_v, homing=True)
-                tick = bridge.tick(0.2)
-                if step.done:
-                    break
-    assert homing.succeeded, homing.phase
-    assert tick.trip is None and abs(tick.sample.angles_rad[0]) < config.homing_tolerance_rad
+    with FirmwareEmulator(initial_state=[2.05, 0.2, 0.0, 0.0]) as emu:
+        with backend_for(emu) as backend:
+            logic = bridge_logic_for(backend, config)
+            outcomes = tick_until(logic, lambda o: o.start is not None, 600)
+    assert outcomes[0].trip == ROTOR_LIMIT                    # starts beyond the limit
+    assert outcomes[0].voltage_v > 0.0                        # ... pushed back inwards
+    assert logic.homing.succeeded, logic.homing.phase
+    start = outcomes[-1]
+    assert start.start is not None and start.trip is None
+    assert abs(start.sample.angles_rad[0]) < config.homing_tolerance_rad
 
 
 @pytest.mark.parametrize("exit_path", ["close", "context_exception", "del", "read_exception"])

@@ -114,7 +114,7 @@ def test_a_timed_out_command_stays_dead_if_the_ticks_then_go_back_within_its_win
 
 def test_homing_commands_may_only_push_inwards_while_the_rotor_is_tripped():
     safety = layer(homing_max_voltage_v=1.5)
-    safety.check_state((2.0, 0.0), STILL)
+    safety.check_state((2.1, 0.0), STILL)              # past the 2.0 rad default limit
     # theta > 0: a positive voltage drives theta negative, i.e. back towards the centre
     assert safety.filter_command(3.0, 0, homing=True) == (1.5, None)
     assert safety.output(1) == (1.5, None)
