@@ -119,6 +119,7 @@ class FirmwareEmulator:
         # set again by run(); defined here so the firmware logic can be driven without it
         self._obs = np.zeros(4)
         self._t0 = 0.0
+        self._next_tick_s = 0.0              # the tick timer: the next State is due then
         self._step_at = math.inf
 
     # ---------------------------------------------------------------- public API
@@ -199,7 +200,7 @@ class FirmwareEmulator:
         self._next_stall = self._t0 + f.stall_every_s if f.stall_every_s else math.inf
         self._open_pty()
         self._ready.set()
-        next_tick = self._t0
+        self._next_tick_s = self._t0
         period = self.period_s / (1.0 + self.drift)
         self._step_at = math.inf
         try:
@@ -216,14 +217,14 @@ class FirmwareEmulator:
                 if now >= self._step_at:
                     self._step_physics()
                     continue
-                if now >= next_tick:
-                    self._tick(now)
-                    next_tick += period
-                    if now - next_tick > 5 * period:   # the OS starved us: restart the clock
+                if now >= self._next_tick_s:
+                    self._tick(now, self._next_tick_s)
+                    self._next_tick_s += period
+                    if now - self._next_tick_s > 5 * period:   # the OS starved us: restart
                         self.stats["overruns"] += 1
-                        next_tick = now + period
+                        self._next_tick_s = now + period
                     continue
-                wait = min(next_tick, self._step_at) - now
+                wait = min(self._next_tick_s, self._step_at) - now
                 if self._delayed:
                     wait = min(wait, self._delayed[0][0] - now)
                 if self._master is None:
@@ -258,7 +259,11 @@ class FirmwareEmulator:
         self._reopen_at = math.inf
         self._reboot_on_replug = False
 
-    def _tick(self, now: float) -> None:
+    def _tick(self, now: float, slot_s: float | None = None) -> None:
+        """One device tick, due at ``slot_s`` (default ``now``) and run at ``now``. The State
+        carries the slot's time, as a hardware timer's tick would: a late thread delays the
+        bytes, not the clock."""
+        slot_s = now if slot_s is None else slot_s
         if self._step_at != math.inf:      # the OS starved us of the half period
             self._step_physics()
         cfg = self._config
@@ -288,7 +293,7 @@ class FirmwareEmulator:
         counts = [_wrap_i32(int(encoder.to_counts(angle)))
                   for angle, encoder in zip(self._obs[:2] - self._encoder_zero_rad,
                                             self._encoders)]
-        device_us = int((now - self._t0) * (1.0 + self.drift) * 1e6)
+        device_us = int((slot_s - self._t0) * (1.0 + self.drift) * 1e6)
         state = proto.State(self._seq & 0xFFFFFFFF, device_us, counts[0], counts[1],
                             self._output_mv, flags)
         if self.state_log is not None:
@@ -516,6 +521,7 @@ class FirmwareEmulator:
         self._tx, self._delayed = tx, delayed
         self._reopen_at, self._step_at = reopen_at, step_at
         self._t0 = now
+        self._next_tick_s = now                       # the tick timer restarts with the clock
         self._encoder_zero_rad = np.array(self._obs[:2], dtype=float)
         self.stats["reboots"] += 1
         self._log("firmware emulator: rebooted")
