@@ -92,10 +92,11 @@ class BridgeNode(Node):
         self.safety = self.logic.safety
         try:
             self.backend.open()
-        except Exception as err:  # noqa: BLE001 - DeviceError, OSError: say which parameter
+        except Exception as err:  # noqa: BLE001 - DeviceError, OSError: say which device
             where = (f"serial.port = {extras['serial'].port!r}" if self.params.backend == "serial"
                      else f"backend = {self.params.backend!r}")
-            raise ConfigError(f"{where}: cannot open the device: {err}") from None
+            raise common.StartupError(f"the device at {where} did not start: "
+                                      f"{type(err).__name__}: {err}") from None
 
         self._lock = threading.Lock()          # held around every call into self.logic
         self._stop = threading.Event()

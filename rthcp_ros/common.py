@@ -211,8 +211,14 @@ def _interrupt(signum, frame) -> None:
     raise KeyboardInterrupt
 
 
-EXIT_INVALID_PARAMETER = 2
+EXIT_INVALID_PARAMETER = 2    # also: the hardware a node needs could not be started
 EXIT_WORKER_FAILED = 1
+
+
+class StartupError(Exception):
+    """The node's parameters are valid, but what they point to could not be started (a
+    device that is absent, or that speaks another protocol version): exit status 2, with
+    the message, as for an invalid parameter, but not called one."""
 
 
 class ExitRequest:
@@ -313,6 +319,9 @@ def run_node(prog: str, summary: str, params_cls: type, run_sections: Sequence[s
                   flush=True)
     except ConfigError as err:
         print(f"{prog}: invalid parameter: {err}", file=sys.stderr, flush=True)
+        status = EXIT_INVALID_PARAMETER
+    except StartupError as err:
+        print(f"{prog}: cannot start: {err}", file=sys.stderr, flush=True)
         status = EXIT_INVALID_PARAMETER
     except (KeyboardInterrupt, ExternalShutdownException):
         pass

@@ -70,3 +70,26 @@ def test_help_lists_every_parameter_with_its_own_description(node, capsys):
         assert rest.startswith("(") and ", default " in rest, line
         description = rest.split("): ", 1)[1]
         assert not description.startswith(name.split(".")[-1] + " ("), line
+
+
+def test_a_device_speaking_another_protocol_version_at_start_up_is_named_as_such(graph):
+    """Valid parameters, but the device answers with another protocol version: status 2 with
+    both versions named, reported as a device that did not start, not as a bad parameter."""
+    from rthcp_core import protocol as proto
+    from rthcp_core.emulator import FaultInjection, FirmwareEmulator
+
+    emulator = FirmwareEmulator(seed=0, faults=FaultInjection())
+    emulator.hello = proto.Hello(proto.PROTOCOL_VERSION + 1, emulator.hello.firmware_name,
+                                 emulator.hello.firmware_version)
+    emulator.start()
+    try:
+        proc = graph.start("bridge", "backend:=serial", f"serial.port:={emulator.port}",
+                           "realtime_priority:=0")
+        proc.popen.wait(timeout=120)
+    finally:
+        emulator.stop()
+    log = proc.log()
+    assert proc.popen.returncode == 2, log[-2000:]
+    assert "bridge: cannot start: the device at serial.port" in log, log[-2000:]
+    assert "ProtocolVersionError" in log and "invalid parameter" not in log, log[-2000:]
+    assert f"version {proto.PROTOCOL_VERSION + 1}" in log, log[-2000:]
