@@ -232,6 +232,35 @@ def load_checkpoint(path: str | os.PathLike) -> dict:
     return payload
 
 
+def require_finite_tensors(where: str, tree: Any) -> None:
+    """Refuse NaN / inf in any floating tensor (or array) of ``tree``, naming it.
+
+    The checksum only proves the file is what was saved: a learner whose fit or update
+    diverged saves NaN weights with a valid checksum, and a planner planning with them
+    samples at random (every score is NaN). Raises InvalidInput naming the tensor's path
+    (``where['actor']['0.weight']``), how many entries are bad and the first of them.
+    """
+    if isinstance(tree, dict):
+        for key, item in tree.items():
+            require_finite_tensors(f"{where}[{key!r}]", item)
+        return
+    if isinstance(tree, (list, tuple)):
+        for i, item in enumerate(tree):
+            require_finite_tensors(f"{where}[{i}]", item)
+        return
+    if isinstance(tree, np.ndarray) and tree.dtype.kind in "fc":
+        tree = torch.from_numpy(np.ascontiguousarray(tree))
+    if not isinstance(tree, torch.Tensor) or not (tree.is_floating_point()
+                                                  or tree.is_complex()):
+        return
+    bad = ~torch.isfinite(tree.detach()).reshape(-1)
+    if bool(bad.any()):
+        first = int(bad.nonzero()[0])
+        raise InvalidInput(f"{where} has {int(bad.sum())} non-finite value(s) of "
+                           f"{tree.numel()} (entry {first} = "
+                           f"{tree.detach().reshape(-1)[first].item()}): refused")
+
+
 def checkpoint_path(directory: str | os.PathLike, step: int) -> Path:
     """Where the checkpoint of training step ``step`` lives: ``checkpoint_<step:08d>.pt``."""
     if isinstance(step, bool) or not isinstance(step, (int, np.integer)) or step < 0:

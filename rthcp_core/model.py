@@ -34,6 +34,10 @@ MIN_OUTPUT_SCALE = 1e-5
 _ANGLES = (0, 1)
 
 
+class FitDiverged(InvalidInput):
+    """A model fit whose loss or weights went non-finite; the weights were restored."""
+
+
 def _mlp(inputs: int, hidden_units: int, hidden_layers: int, outputs: int) -> nn.Sequential:
     layers: list[nn.Module] = []
     width = inputs
@@ -212,6 +216,9 @@ def fit_model(model: DynamicsModel, states, actions, next_states, cfg: ModelConf
                            f"next_states {next_states.shape[0]}")
     cont = _continues(n, next_states, states, episode_id, episode_start)   # may refuse
     started = time.perf_counter()
+    # a step on a non-finite loss (data the float32 fit overflows on, 1e20 rad/s) turns
+    # every weight NaN: refused, with the model as it was before the fit
+    before = {k: v.detach().clone() for k, v in model.state_dict().items()}
     actions = actions.clamp(-1.0, 1.0)
     voltage_v = model.max_voltage_v * actions
     fit_normalisers(model, states, actions, next_states)
@@ -261,6 +268,12 @@ def fit_model(model: DynamicsModel, states, actions, next_states, cfg: ModelConf
         pred_loss = torch.where(mask, error, zero).sum() / count
         penalty = torch.where(mask, torch.stack(outputs, 1).square().mean(-1), zero).sum() / count
         loss = penalty + lam * pred_loss if model.has_prior else pred_loss
+        if not bool(torch.isfinite(loss)):
+            model.load_state_dict(before)
+            raise FitDiverged(f"model fit step {i + 1} of {steps}: loss = {float(loss.detach())!r} "
+                              f"(prediction {float(pred_loss.detach())!r}, output_scale "
+                              f"{scale.tolist()}): not finite, the model is left as it was "
+                              "before the fit")
         optimiser.zero_grad(set_to_none=True)
         loss.backward()
         optimiser.step()
@@ -268,6 +281,12 @@ def fit_model(model: DynamicsModel, states, actions, next_states, cfg: ModelConf
         pred_history[i] = pred_loss.detach()
         penalty_history[i] = penalty.detach()
 
+    bad = [name for name, value in model.state_dict().items()
+           if value.is_floating_point() and not bool(torch.isfinite(value).all())]
+    if bad:     # a finite loss can still overflow a gradient into Adam
+        model.load_state_dict(before)
+        raise FitDiverged(f"model fit: weights {bad[:4]} not finite after {steps} steps; "
+                          "the model is left as it was before the fit")
     tail = max(1, steps // 10)
     return {
         "steps": steps,

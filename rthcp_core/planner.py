@@ -38,6 +38,7 @@ from __future__ import annotations
 
 import contextlib
 import logging
+import math
 from dataclasses import dataclass
 from typing import Any, Callable, Protocol
 
@@ -243,6 +244,19 @@ def _checked(name: str, value: Any, shape: tuple[int, ...] | None) -> np.ndarray
     return array
 
 
+def _require_scored(best_return: float, actions: torch.Tensor, start: torch.Tensor) -> None:
+    """Refuse a plan no rollout really scored: when every candidate scored NaN / inf (they
+    all became DIVERGED_RETURN), CEM's "best" is a random sample; with NaN networks it is
+    every time, and those are +-V_max plans. No plan is better: the executor plays 0 V."""
+    if not math.isfinite(best_return) or best_return <= DIVERGED_RETURN:
+        raise InvalidInput(f"plan refused: best predicted return = {best_return!r}, every "
+                           "candidate's rollout diverged or scored NaN (non-finite model or "
+                           f"networks? predicted start state {start.tolist()})")
+    if not bool(torch.isfinite(actions).all()):
+        raise InvalidInput(f"plan refused: actions {actions.tolist()} are not finite "
+                           "(a NaN policy)")
+
+
 def plan(state: Any, pending_actions: Any, model: DynamicsModel, actor: Actor,
          critic1: Critic, critic2: Critic, cfg: PlannerConfig, task: TaskConfig,
          generator: torch.Generator, warm_start_mean: Any = None,
@@ -253,7 +267,8 @@ def plan(state: Any, pending_actions: Any, model: DynamicsModel, actor: Actor,
     k..k+d-1. ``warm_start_mean`` is the previous plan's ``mean`` (unshifted); it is used
     when ``cfg.warm_start`` and advanced by ``shift`` ticks, by default max(d, 1): with
     d-step MPC consecutive plans start d ticks apart (1 when plans are made every tick).
-    NaN/inf in ``state`` or ``pending_actions`` raise InvalidInput naming the argument.
+    NaN/inf in ``state`` or ``pending_actions`` raise InvalidInput naming the argument, and
+    so does a plan whose best score is not a real return (``_require_scored``).
     """
     state_t = torch.from_numpy(_checked("state", state, (4,)))
     pending_t = torch.from_numpy(_checked("pending_actions", pending_actions, None))
@@ -270,6 +285,7 @@ def plan(state: Any, pending_actions: Any, model: DynamicsModel, actor: Actor,
     nets = _Nets(actor, critic1, critic2, cfg.dtype == "bfloat16")
     actions, start, mean, best_return, elite_return = kernel(
         state_t, pending_t, mean, noise, policy_noise, model, nets, cfg, task)
+    _require_scored(float(best_return), actions, start)
     return PlanResult(actions=actions.numpy().astype(np.float64),
                       start_state=start.numpy().astype(np.float64),
                       mean=mean.numpy().astype(np.float64),

@@ -21,6 +21,7 @@ from rthcp_core.validation import InvalidInput, require_finite
 
 _FLOAT_FIELDS = ("state", "action", "reward", "next_state")
 _FIELDS = _FLOAT_FIELDS + ("terminated", "episode_id")
+_FLOAT32_MAX = float(np.finfo(np.float32).max)
 
 
 def _to_numpy(value: Any) -> np.ndarray:
@@ -104,6 +105,14 @@ class ReplayBuffer:
         for name, value in (("state", states), ("action", columns["action"]),
                             ("reward", columns["reward"]), ("next_state", next_states)):
             require_finite(name, value)
+            # stored float64, trained on float32: 1e39 is finite here and inf there, and
+            # one such row broke every later model fit while it stayed in the buffer
+            beyond = np.argwhere(np.abs(value) > _FLOAT32_MAX)
+            if beyond.size:
+                at = tuple(int(i) for i in beyond[0])
+                raise InvalidInput(f"{name}[{', '.join(map(str, at))}] = {float(value[at])!r}: "
+                                   f"beyond float32 range (+-{_FLOAT32_MAX:.4g}), which the "
+                                   "networks are trained in")
         if np.any(np.abs(columns["action"]) > 1.0):
             bad = np.flatnonzero(np.abs(columns["action"]) > 1.0)[:8]
             raise InvalidInput(f"action outside the normalised range [-1, 1] at {bad.tolist()}: "

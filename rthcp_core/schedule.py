@@ -14,15 +14,18 @@ from __future__ import annotations
 import logging
 import time
 from dataclasses import dataclass
+from typing import Any
 
 import numpy as np
 import torch
 
 from rthcp_core import task as task_fn
-from rthcp_core.config import RunConfig, to_dict
-from rthcp_core.model import fit_model, make_model
+from rthcp_core.checkpoint import require_finite_tensors
+from rthcp_core.config import ConfigError, RunConfig, to_dict
+from rthcp_core.model import FitDiverged, fit_model, make_model
 from rthcp_core.replay import ReplayBuffer
 from rthcp_core.td3 import TD3Agent
+from rthcp_core.validation import InvalidInput
 
 log = logging.getLogger(__name__)
 
@@ -35,9 +38,11 @@ class LearnerStats:
 
     real_transitions: int = 0             # in D_real now (stops growing at its capacity)
     observed_transitions: int = 0         # ever observed: a recording-fed learner's step
+    refused_transitions: int = 0          # recorded ones D_real refused (learn_recorded)
     imagined_transitions: int = 0
     td3_updates: int = 0
     model_fits: int = 0
+    failed_model_fits: int = 0            # refits refused (non-finite loss): old model kept
     imagination_rounds: int = 0
     last_critic_loss: float = float("nan")
     last_actor_loss: float = float("nan")
@@ -47,8 +52,49 @@ class LearnerStats:
 
 
 #: LearnerStats fields a checkpoint carries; the data sizes are re-read from the buffers
-_RESUMED_STATS = ("td3_updates", "model_fits", "imagination_rounds", "last_critic_loss",
+_RESUMED_STATS = ("td3_updates", "model_fits", "failed_model_fits", "imagination_rounds", "last_critic_loss",
                   "last_actor_loss", "last_model_loss", "update_seconds")
+
+
+#: config fields a checkpoint's weights depend on (a dotted name covers its whole section):
+#: under another value the model predicts for another robot, period or voltage range, the
+#: critics value another task or discount, the networks do not even load (sizes), or they
+#: were never trained for this algorithm (a TD3 baseline has an unfitted model). Episode
+#: length, reset noise, the success threshold, learning rates and the schedule are not:
+#: the weights mean the same under those.
+WEIGHTS_DEPEND_ON = ("algorithm", "task.period_s", "task.max_voltage_v", "task.rotor_limit_cos",
+                     "physics", "model.kind", "model.hidden_units", "model.hidden_layers",
+                     "model.prior_substeps", "td3.hidden_sizes", "td3.gamma")
+
+
+def _flat(tree: Any, prefix: str = "") -> dict[str, Any]:
+    flat: dict[str, Any] = {}
+    for key, value in tree.items():
+        if isinstance(value, dict):
+            flat.update(_flat(value, f"{prefix}{key}."))
+        else:
+            flat[f"{prefix}{key}"] = value
+    return flat
+
+
+def require_same_networks(saved_config: Any, config: RunConfig, where: str) -> None:
+    """Refuse a checkpoint whose config differs from ``config`` in a ``WEIGHTS_DEPEND_ON``
+    field, with a ConfigError naming each such field and both values. Fields only one side
+    has (older or newer code) are not compared."""
+    if not isinstance(saved_config, dict):
+        raise ConfigError(f"{where}: its config is a {type(saved_config).__name__}, not a "
+                          "mapping: not a learner checkpoint")
+    saved, wanted = _flat(saved_config), _flat(to_dict(config))
+    differ = sorted(key for key in saved.keys() & wanted.keys()
+                    if any(key == f or key.startswith(f + ".") for f in WEIGHTS_DEPEND_ON)
+                    and saved[key] != wanted[key])
+    if differ:
+        shown = "; ".join(f"{key} = {saved[key]!r} there, {wanted[key]!r} here"
+                          for key in differ[:5])
+        more = f" (and {len(differ) - 5} more)" if len(differ) > 5 else ""
+        raise ConfigError(f"{where} was trained under another configuration: {shown}{more}; "
+                          "its weights mean nothing (or do not fit) here. Use the run "
+                          "config it was trained with, or another checkpoint directory")
 
 
 def _due(step: int, last_step: int, every: int) -> bool:
@@ -95,10 +141,19 @@ class Learner:
         refit and imagination after the episode. Without, they only refill D_real (splits a
         resumed learner had already learned from). The step is the count of transitions
         ever observed, not D_real's length, which stops at the buffer's capacity and would
-        stop the schedule with it. Returns whether the planning networks changed.
+        stop the schedule with it. Returns whether the planning networks changed. A transition
+        D_real refuses (InvalidInput: a value beyond float32) is counted and logged, and the
+        rest of the episode is still learned from.
         """
         for t in transitions:
-            self.observe(t.state, t.action, t.reward, t.next_state, t.terminated, t.episode_id)
+            try:
+                self.observe(t.state, t.action, t.reward, t.next_state, t.terminated,
+                             t.episode_id)
+            except InvalidInput as err:
+                self.stats.refused_transitions += 1
+                log.warning("recorded transition refused (%d so far): %s",
+                            self.stats.refused_transitions, err)
+                continue
             if learn:
                 self.after_step(self.stats.observed_transitions)
         return learn and self.between_episodes(self.stats.observed_transitions)
@@ -127,9 +182,10 @@ class Learner:
         changed = False
         if (len(self.real) >= sched.model_fit_first
                 and _due(step, self._last_fit_step, sched.model_fit_every)):
-            self.fit_model()
-            self._last_fit_step = step
-            changed = True
+            # a refused fit keeps the old model (nothing changed) and is due again next time
+            if self.fit_model() is not None:
+                self._last_fit_step = step
+                changed = True
         if (self._last_fit_step >= 0 and sched.imagination_updates > 0
                 and len(self.real) >= sched.learning_starts
                 and _due(step, self._last_imagination_step, sched.imagination_every)):
@@ -149,12 +205,21 @@ class Learner:
         if "actor_loss" in losses:
             self.stats.last_actor_loss = float(losses["actor_loss"])
 
-    def fit_model(self) -> dict:
+    def fit_model(self) -> dict | None:
+        """Refit the model on D_real; None (counted, logged, the previous weights kept) when
+        the fit went non-finite: NaN weights would be checkpointed and planned with."""
         t0 = time.perf_counter()
         data = self.real.arrays()
-        result = fit_model(self.model, data["state"], data["action"], data["next_state"],
-                           self.config.model, episode_id=data["episode_id"],
-                           generator=self.generator)
+        try:
+            result = fit_model(self.model, data["state"], data["action"], data["next_state"],
+                               self.config.model, episode_id=data["episode_id"],
+                               generator=self.generator)
+        except FitDiverged as err:
+            self.stats.failed_model_fits += 1
+            self.stats.update_seconds += time.perf_counter() - t0
+            log.warning("model refit on %d transitions refused (%d so far), the previous "
+                        "model is kept: %s", len(self.real), self.stats.failed_model_fits, err)
+            return None
         self.stats.model_fits += 1
         self.stats.last_model_loss = float(result["pred_loss_last"])
         self.stats.update_seconds += time.perf_counter() - t0
@@ -214,6 +279,10 @@ class Learner:
 
     # ------------------------------------------------------------------ checkpoints
     def checkpoint_payload(self, step: int, episode: int) -> dict:
+        """Everything to resume; InvalidInput naming the tensor if a weight is not finite
+        (a diverged TD3 update): such a checkpoint must never be written or announced."""
+        require_finite_tensors("model", self.model.state_dict())
+        require_finite_tensors("agent", self.agent.state_dict())
         return {
             "format": CHECKPOINT_FORMAT,
             "config": to_dict(self.config),
@@ -253,10 +322,24 @@ class Learner:
         return restored
 
     def load_payload(self, payload: dict, with_replay: bool = True) -> dict:
-        """Restore networks (and data); returns the payload's meta. Raises on a mismatch."""
+        """Restore networks (and data); returns the payload's meta. Raises on a mismatch.
+
+        Checked before anything is changed: a checkpoint of another configuration
+        (``require_same_networks``: ConfigError naming the fields, so a node exits 2 with
+        the reason, not a traceback of weights that do not fit) and non-finite weights
+        (InvalidInput naming the tensor).
+        """
         if payload.get("format") != CHECKPOINT_FORMAT:
             raise ValueError(f"checkpoint format {payload.get('format')!r}: "
                              f"expected {CHECKPOINT_FORMAT!r}")
+        for key in ("model", "agent", "meta"):
+            if not isinstance(payload.get(key), dict):
+                raise InvalidInput(f"checkpoint payload[{key!r}] is "
+                                   f"{type(payload.get(key)).__name__}: expected a mapping")
+        if "config" in payload:
+            require_same_networks(payload["config"], self.config, "the checkpoint")
+        require_finite_tensors("checkpoint model", payload["model"])
+        require_finite_tensors("checkpoint agent", payload["agent"])
         self.model.load_state_dict(payload["model"])
         self.agent.load_state_dict(payload["agent"])
         meta = payload["meta"]

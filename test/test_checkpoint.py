@@ -320,3 +320,20 @@ def test_a_malformed_numpy_marker_is_refused_even_with_a_valid_checksum(tmp_path
 def test_saved_files_are_world_readable(tmp_path):
     path = save_checkpoint(tmp_path / "c.pt", {"x": 1})
     assert path.stat().st_mode & 0o777 == 0o644       # not mkstemp's 0600
+
+
+def test_require_finite_tensors_names_the_non_finite_tensor_and_ignores_the_rest():
+    """A checksum proves a file is what was saved, not that the weights are usable: a
+    diverged learner saves NaN weights with a valid checksum."""
+    from rthcp_core.checkpoint import require_finite_tensors
+    tree = {"actor": OrderedDict(w=torch.ones(3), b=torch.tensor([0.0, float("nan")])),
+            "generator": torch.zeros(4, dtype=torch.uint8), "loss": float("nan"),
+            "replay": [np.array([1.0, np.inf])]}
+    with pytest.raises(InvalidInput, match=r"agent\['actor'\]\['b'\] has 1 non-finite value\(s\) "
+                                           r"of 2 \(entry 1 = nan\)"):
+        require_finite_tensors("agent", tree)
+    tree["actor"]["b"] = torch.zeros(2)
+    with pytest.raises(InvalidInput, match=r"agent\['replay'\]\[0\] has 1 non-finite"):
+        require_finite_tensors("agent", tree)
+    tree["replay"] = []
+    require_finite_tensors("agent", tree)     # ints and plain floats are not weights

@@ -366,3 +366,27 @@ def test_make_model_seed_fixes_the_initialisation():
     a, b, c = (make_model(ModelConfig(), PARAMS, TASK, seed=s) for s in (3, 3, 4))
     assert torch.equal(a.net[0].weight, b.net[0].weight)
     assert not torch.equal(a.net[0].weight, c.net[0].weight)
+
+
+@pytest.mark.parametrize("kind", ["hybrid", "mlp"])
+def test_a_fit_whose_loss_goes_non_finite_is_refused_and_leaves_the_model_as_it_was(kind):
+    """One recorded alpha_dot of 1e20 rad/s (finite in float32) made the loss NaN; the
+    optimiser stepped on it and every weight became NaN, which was checkpointed and planned
+    with. The fit is refused before that step and the weights from before it come back."""
+    from rthcp_core.model import FitDiverged
+    model = _perturbed(kind)
+    before = {k: v.clone() for k, v in model.state_dict().items()}
+    states, actions = _states(64).numpy(), _actions(64).numpy()
+    next_states = states + 0.01
+    next_states[5, 3] = 1e20
+    with pytest.raises(FitDiverged, match=r"model fit step \d+ of 5: loss = nan"):
+        fit_model(model, states, actions, next_states,
+                  ModelConfig(kind=kind, max_fit_steps=5, batch_size=16),
+                  generator=torch.Generator().manual_seed(0))
+    for name, value in model.state_dict().items():
+        torch.testing.assert_close(value, before[name], rtol=0, atol=0, msg=name)
+    next_states[5, 3] = 0.0                      # the same model then fits as usual
+    result = fit_model(model, states, actions, next_states,
+                       ModelConfig(kind=kind, max_fit_steps=5, batch_size=16),
+                       generator=torch.Generator().manual_seed(0))
+    assert np.isfinite(result["pred_loss_last"])

@@ -454,3 +454,22 @@ def test_one_cem_decision_matches_the_update_rule_worked_by_hand() -> None:
     assert float(best_return) == pytest.approx(winner[1], abs=1e-5)
     assert float(elite_return) == pytest.approx(g2[top2].mean(), abs=1e-5)
     assert float(elite_return) < float(best_return) - 1e-3       # a mean, not the best
+
+
+@pytest.mark.parametrize("broken", ["model", "actor", "critic"])
+def test_nan_networks_never_yield_a_plan(broken) -> None:
+    """With NaN weights every candidate scores NaN, which became DIVERGED_RETURN, and CEM
+    returned a random sample: +-4 V plans. The plan is refused instead (no plan: the
+    executor plays 0 V), and the planner's warm start is left alone."""
+    cfg = eager(population=64, policy_samples=8, iterations=2, horizon=4, elites=8)
+    planner = _real_planner(cfg, 0)
+    good = planner.plan(np.zeros(4), np.zeros(2))
+    net = {"model": planner.model.net, "actor": planner.agent.actor,
+           "critic": planner.agent.critic1}[broken]
+    with torch.no_grad():
+        for p in net.parameters():
+            p.fill_(float("nan"))
+    with pytest.raises(InvalidInput, match="plan refused: best predicted return = -1000000000"
+                                           ".0, every candidate's rollout diverged"):
+        planner.plan(np.zeros(4), np.zeros(2))
+    np.testing.assert_array_equal(planner._previous_mean, good.mean)

@@ -217,3 +217,21 @@ def test_load_state_dict_refuses_a_mismatch_and_leaves_the_buffer_unchanged():
     with pytest.raises(InvalidInput, match="reward"):
         target.load_state_dict(poisoned_state)
     np.testing.assert_array_equal(target.arrays()["reward"], [0.0, 10.0])
+
+
+def test_a_finite_value_beyond_float32_is_refused_naming_the_field_and_entry():
+    """1e39 is finite in float64 storage and inf in the float32 the networks train in: one
+    such row made every later model fit fail for as long as it stayed in the buffer."""
+    buffer = ReplayBuffer(10)
+    states, actions, rewards, next_states, done, ids = _batch(range(5))
+    next_states[2, 3] = 1e39
+    with pytest.raises(InvalidInput, match=r"next_state\[2, 3\] = 1e\+39: beyond float32"):
+        buffer.add_batch(states, actions, rewards, next_states, done, ids)
+    assert len(buffer) == 0
+    rewards[4] = -3.5e38
+    next_states[2, 3] = 3.0e38                         # within float32: stored
+    with pytest.raises(InvalidInput, match=r"reward\[4\] = -3.5e\+38"):
+        buffer.add_batch(states, actions, rewards, next_states, done, ids)
+    rewards[4] = 0.0
+    buffer.add_batch(states, actions, rewards, next_states, done, ids)
+    assert bool(torch.isfinite(buffer.sample(64, np.random.default_rng(0))["next_state"]).all())

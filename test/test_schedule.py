@@ -259,3 +259,90 @@ def test_a_recording_fed_learner_keeps_its_schedule_once_the_buffer_is_full():
     # refilling only (a resumed learner's learned splits): observed, nothing learned
     assert not learner.learn_recorded(episode(500), learn=False)
     assert learner.stats.observed_transitions == 1700 and learner.stats.model_fits == 4
+
+
+def test_a_refit_that_goes_non_finite_keeps_the_old_model_and_is_counted():
+    """One recorded sample of 1e20 rad/s made the refit's loss NaN: the NaN weights were
+    checkpointed, announced and planned with. The fit is refused, the model kept, nothing
+    changes (no version bump) and the fit is due again next episode."""
+    learner = Learner(_config(learning_starts=100_000, model_fit_first=50,
+                              imagination_updates=0), capacity=400)
+    _fill(learner, 60)
+    learner.fit_model()                                   # a fitted model to keep
+    before = {k: v.clone() for k, v in learner.model.state_dict().items()}
+    version = learner.stats.version
+    state = np.zeros(4)
+    learner.observe(state, 0.5, 0.0, np.array([0.0, 0.0, 0.0, 1e20]), False, 99)
+    assert learner.between_episodes(100) is False
+    assert learner.stats.failed_model_fits == 1 and learner.stats.model_fits == 1
+    assert learner.stats.version == version and learner._last_fit_step < 0
+    for name, value in learner.model.state_dict().items():
+        torch.testing.assert_close(value, before[name], rtol=0, atol=0, msg=name)
+    payload = learner.checkpoint_payload(100, 1)           # still finite: can be written
+    assert payload["meta"]["stats"]["failed_model_fits"] == 1
+
+
+def test_non_finite_weights_are_never_put_into_a_checkpoint_payload():
+    from rthcp_core.validation import InvalidInput
+    learner = Learner(_config())
+    with torch.no_grad():
+        learner.agent.critic1.net[0].weight[0, 0] = float("inf")
+    with pytest.raises(InvalidInput, match=r"agent\['critic1'\]\['net.0.weight'\] has 1 "
+                                        r"non-finite"):
+        learner.checkpoint_payload(1, 0)
+
+
+def test_load_payload_refuses_another_configuration_and_non_finite_weights_unchanged():
+    """A learner resumed a checkpoint of another task or algorithm silently, and died with
+    torch's raw RuntimeError on other hidden_sizes (exit 1): ConfigError names each field
+    and both values (the learner node exits 2 with it), before anything is loaded."""
+    from rthcp_core.config import ConfigError
+    from rthcp_core.validation import InvalidInput
+    config = _config()
+    other = dataclasses.replace(config, algorithm="td3", delay_steps=1,
+                                td3=dataclasses.replace(config.td3, hidden_sizes=[64, 64]),
+                                task=dataclasses.replace(config.task, max_voltage_v=8.0))
+    foreign = Learner(other).checkpoint_payload(10, 1)
+    learner = Learner(config)
+    actor = {k: v.clone() for k, v in learner.agent.actor.state_dict().items()}
+    with pytest.raises(ConfigError, match=r"algorithm = 'td3' there, 'rthcp' here; "
+                                          r"task.max_voltage_v = 8.0 there, 4.0 here; "
+                                          r"td3.hidden_sizes = \[64, 64\] there, \[32, 32\] here"):
+        learner.load_payload(foreign)
+    # what may differ: the schedule, learning rates, episode length
+    fine = dataclasses.replace(config, schedule=dataclasses.replace(config.schedule,
+                                                                    total_steps=9999),
+                               task=dataclasses.replace(config.task, episode_steps=300))
+    Learner(fine).load_payload(Learner(config).checkpoint_payload(5, 0))
+    nan = Learner(config).checkpoint_payload(10, 1)
+    nan["agent"]["actor"]["net.0.bias"][3] = float("nan")
+    with pytest.raises(InvalidInput, match=r"checkpoint agent\['actor'\]\['net.0.bias'\]"):
+        learner.load_payload(nan)
+    for name, value in learner.agent.actor.state_dict().items():
+        torch.testing.assert_close(value, actor[name], rtol=0, atol=0)
+    assert learner.stats.version == 0 and len(learner.real) == 0
+
+
+def test_a_recorded_transition_beyond_float32_is_refused_alone():
+    """A velocity of 1e39 rad/s (finite float64) entered D_real and was inf in every later
+    float32 fit: each learn_recorded raised from then on. Now that one transition is
+    refused and counted, and the rest of its episode and every later one is learned."""
+    from types import SimpleNamespace
+    learner = Learner(_config(learning_starts=100_000, model_fit_first=20,
+                              model_fit_every=1, imagination_updates=0), capacity=400)
+    rng = np.random.default_rng(0)
+
+    def episode(n, bad_at=None):
+        rows = []
+        for i in range(n):
+            nxt = rng.normal(size=4) * 0.1
+            if i == bad_at:
+                nxt[3] = 1e39
+            rows.append(SimpleNamespace(state=rng.normal(size=4) * 0.1, action=0.1, reward=0.5,
+                                        next_state=nxt, terminated=False, episode_id=0))
+        return rows
+
+    assert learner.learn_recorded(episode(30, bad_at=5), learn=True)
+    assert learner.stats.refused_transitions == 1 and len(learner.real) == 29
+    assert learner.learn_recorded(episode(30), learn=True)
+    assert learner.stats.model_fits == 2 and learner.stats.failed_model_fits == 0
