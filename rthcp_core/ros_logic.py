@@ -70,12 +70,36 @@ def _field_array(field_name: str, values: Any, count: int, allow_empty: bool) ->
     return array
 
 
+def _safety_bounds() -> dict[str, float]:
+    from rthcp_core.config import SafetyConfig
+    safety = SafetyConfig()
+    return {"rotor velocity": 10 * safety.rotor_velocity_limit_rad_s,
+            "pendulum velocity": 10 * safety.pendulum_velocity_limit_rad_s,
+            "rotor effort": 10 * safety.max_voltage_v}
+
+
+#: |value| beyond these is no measurement of this pendulum: 10x the bridge's trip limits
+#: (SafetyConfig: 30 and 50 rad/s, 4 V) and a thousand turns of either angle (unwrapped).
+#: A corrupt or foreign message that passes as finite float64 (1e20 or 1e39 rad/s) is
+#: refused here, one sample, instead of turning the float32 model fit NaN or inf later.
+JOINT_STATE_BOUNDS = {"rotor position": 2000 * math.pi, "pendulum position": 2000 * math.pi,
+                      **_safety_bounds()}
+
+
+def _require_bounded(field_name: str, joint: str, value: float) -> None:
+    bound = JOINT_STATE_BOUNDS.get(f"{joint} {field_name}")
+    if bound is not None and abs(value) > bound:
+        raise InvalidInput(f"JointState.{field_name} of {joint!r} = {value!r}: beyond "
+                           f"+-{bound:g}, no measurement of this pendulum")
+
+
 def joint_state_sample(stamp_ns: int, names: Sequence[str], position: Any, velocity: Any,
                        effort: Any = ()) -> JointSample:
     """Validate a JointState's fields; names may come in any order, but exactly rotor, pendulum.
 
     ``effort`` may be empty (a publisher that does not report voltages); then
     ``applied_voltage_v`` is None and the learner cannot use the sample as an action.
+    Values beyond ``JOINT_STATE_BOUNDS`` (no measurement of this pendulum) are refused.
     """
     names = [str(n) for n in names]
     if sorted(names) != sorted(JOINT_NAMES):
@@ -88,6 +112,11 @@ def joint_state_sample(stamp_ns: int, names: Sequence[str], position: Any, veloc
     order = [names.index(n) for n in JOINT_NAMES]
     state = np.array([pos[order[0]], pos[order[1]], vel[order[0]], vel[order[1]]])
     voltage = float(eff[order[0]]) if eff.size else None
+    for joint, i in zip(JOINT_NAMES, order):
+        _require_bounded("position", joint, float(pos[i]))
+        _require_bounded("velocity", joint, float(vel[i]))
+    if voltage is not None:
+        _require_bounded("effort", "rotor", voltage)
     return JointSample(int(stamp_ns), state, voltage)
 
 
@@ -672,18 +701,29 @@ class TransitionBuilder:
     shows no more will come. One whose end never comes (a bridge stopped without it, then
     restarted, numbering from 0 again) is closed, truncated, by the next start record once a
     state at or after that start shows it is over, so no episode ever spans two bridge runs.
-    Transitions join consecutive ticks only (a stamp gap over 1.5 dt breaks the chain), take
-    the action from the next state's effort (the voltage really applied in between), and are
-    never made across an episode boundary; states outside every episode (homing) are
-    dropped. An episode without a single transition (a recorder started late gets the
+    Transitions join consecutive ticks only (stamps one period apart, within a quarter
+    period; a longer gap breaks the chain), take the action from the next state's effort
+    (the voltage really applied in between), and are never made across an episode boundary;
+    states outside every episode (homing) are dropped. States off the dt grid (a second
+    publisher, a shifted republication: not a whole number of periods after the state
+    before) are refused and counted (``off_grid_samples``): they made 5 and 15 ms
+    "transitions". A state more than ``JUMP_NS`` ahead of the newest (a clock glitch) waits
+    for a second state near it before it counts: alone, it moved the newest time for good
+    and the states of the next episode were forgotten as old (``lone_samples`` counts those
+    refused). An episode without a single transition (a recorder started late gets the
     latched records of episodes whose states it never saw) is not emitted.
     """
 
     KEEP_UNCLAIMED_NS = NS_PER_S    # states outside every known episode, kept this long
+    JUMP_NS = NS_PER_S              # a state this far ahead of the newest needs a neighbour
+    GRID_TOLERANCE = 0.25           # on the grid: within (strictly) this share of a period
 
     def __init__(self, task: TaskConfig) -> None:
         self.task = task
-        self.max_gap_ns = int(1.5 * task.period_s * NS_PER_S)
+        self.period_ns = int(round(task.period_s * NS_PER_S))
+        self._lone: JointSample | None = None           # far ahead, not confirmed yet
+        self.off_grid_samples = 0    # in an episode, off its dt grid: refused
+        self.lone_samples = 0        # far ahead of every other state, never confirmed
         self._samples: dict[int, JointSample] = {}
         self._starts: dict[tuple[int, int], Any] = {}   # (episode, start stamp) -> record
         self._caps: dict[tuple[int, int], int] = {}     # ... -> stamp of the next start
@@ -695,8 +735,43 @@ class TransitionBuilder:
         self.empty_episodes = 0      # finished with no transition (no states recorded)
 
     def add_sample(self, sample: JointSample) -> None:
-        self._samples[sample.stamp_ns] = sample
-        self._newest_ns = max(self._newest_ns, sample.stamp_ns)
+        stamp, lone = sample.stamp_ns, self._lone
+        if lone is not None and stamp == lone.stamp_ns:
+            return                              # a duplicate confirms nothing
+        if lone is not None and abs(stamp - lone.stamp_ns) <= self.JUMP_NS:
+            self._lone = None                   # a second state near it: time went on there
+            self._samples[lone.stamp_ns] = lone
+            self._newest_ns = max(self._newest_ns, lone.stamp_ns)
+        elif not self._newest_ns or stamp > self._newest_ns + self.JUMP_NS:
+            if lone is not None:                # the earlier one never got a neighbour
+                self.lone_samples += 1
+            self._lone = sample
+            return
+        self._samples[stamp] = sample
+        self._newest_ns = max(self._newest_ns, stamp)
+
+    @property
+    def refused_samples(self) -> int:
+        """States refused as off the grid or as a lone far-future stamp."""
+        return self.off_grid_samples + self.lone_samples
+
+    def _periods(self, gap_ns: int) -> int:
+        """How many whole periods ``gap_ns`` is (0 if it is no whole number >= 1)."""
+        n = round(gap_ns / self.period_ns)
+        ok = n >= 1 and abs(gap_ns - n * self.period_ns) < self.GRID_TOLERANCE * self.period_ns
+        return n if ok else 0
+
+    def _on_grid(self, stamps: list[int]) -> list[int]:
+        """The sorted ``stamps`` on the dt grid: each a whole number of periods after the one
+        kept before it. A state off that grid is kept only when the next is one period
+        after it (a restarted bridge schedule shifts the grid); the others are refused."""
+        kept: list[int] = []
+        for i, stamp in enumerate(stamps):
+            if kept and not self._periods(stamp - kept[-1]):
+                if i + 1 == len(stamps) or self._periods(stamps[i + 1] - stamp) != 1:
+                    continue
+            kept.append(stamp)
+        return kept
 
     def add_event(self, event: Any) -> None:
         """An ``rthcp_core.bag.EpisodeEvent`` (duplicates, e.g. latched re-deliveries, ignored)."""
@@ -737,11 +812,13 @@ class TransitionBuilder:
                 if cap is None or not (self._newest_ns >= cap or final):
                     continue
                 stamps = sorted(s for s in self._samples if start.stamp_ns <= s < cap)
-                self._emit(out, key, start, None, stamps, len(stamps))
+                self._emit(out, key, start, None, stamps, None)
                 continue
             stamps = sorted(s for s in self._samples if start.stamp_ns <= s <= end.stamp_ns)
             expected = end.tick - start.tick + 1
-            if not (len(stamps) >= expected or self._newest_ns > end.stamp_ns or final):
+            # off-grid extras must not make an episode look whole before its last ticks came
+            if not (len(self._on_grid(stamps)) >= expected or self._newest_ns > end.stamp_ns
+                    or final):
                 continue
             del self._ends[(end.episode, end.stamp_ns)]
             self._emit(out, key, start, end, stamps, expected)
@@ -760,14 +837,17 @@ class TransitionBuilder:
             # never into the next episode, whose start record did come
             cap = min(self._caps.get(key, until_ns + 1), until_ns + 1)
             stamps = sorted(s for s in self._samples if start.stamp_ns <= s < cap)
-            self._emit(out, key, start, None, stamps, len(stamps))
+            self._emit(out, key, start, None, stamps, None)
         self._forget_old()
         return out
 
     def _emit(self, out: list, key: tuple[int, int], start, end, stamps: list[int],
-              expected: int) -> None:
+              expected: int | None) -> None:
+        """``expected`` ticks (None: as many as on the grid, the records do not say)."""
         self._done.add(key)
-        episode = self._episode(start, end, stamps, expected)
+        kept = self._on_grid(stamps)
+        self.off_grid_samples += len(stamps) - len(kept)
+        episode = self._episode(start, end, kept, len(kept) if expected is None else expected)
         if episode.transitions:
             out.append(episode)
         else:
@@ -779,7 +859,7 @@ class TransitionBuilder:
         transitions = []
         for before, after in zip(stamps, stamps[1:]):
             s0, s1 = self._samples[before], self._samples[after]
-            if after - before > self.max_gap_ns or s1.applied_voltage_v is None:
+            if self._periods(after - before) != 1 or s1.applied_voltage_v is None:
                 continue
             action = float(np.clip(s1.applied_voltage_v / self.task.max_voltage_v, -1, 1))
             reward = float(task_fn.reward(s1.state, action))
@@ -1090,27 +1170,47 @@ def require_known(names: Iterable[str], known: Iterable[str]) -> None:
 
 # --------------------------------------------------------------------------- networks
 
-def networks_from_payload(payload: Mapping[str, Any]) -> tuple[Any, Any, dict]:
+def networks_from_payload(payload: Mapping[str, Any], expected: Any = None
+                          ) -> tuple[Any, Any, dict]:
     """(model, agent, meta) rebuilt from a learner checkpoint payload, for the planner.
 
-    The architecture comes from the payload's own config, so a planner started with other
-    sizes still loads what the learner trained. Raises InvalidInput / ConfigError on a
-    payload that does not fit.
+    The architecture comes from the payload's own config. With ``expected`` (the planner's
+    RunConfig) a checkpoint trained under another configuration is refused, ConfigError
+    naming each field and both values (schedule.WEIGHTS_DEPEND_ON: algorithm, period,
+    voltage range, physics, model and network sizes: a TD3 baseline's unfitted model, or
+    one trained for 0.01 s, is no model to plan with here). Non-finite weights (a diverged
+    learner: every plan would be a random +-V_max sample) and malformed parts raise
+    InvalidInput naming them.
     """
+    from rthcp_core.checkpoint import require_finite_tensors
     from rthcp_core.config import RunConfig, from_dict
     from rthcp_core.model import make_model
+    from rthcp_core.schedule import require_same_networks
     from rthcp_core.td3 import TD3Agent
 
     for key in ("config", "model", "agent", "meta"):
         if key not in payload:
             raise InvalidInput(f"checkpoint payload lacks {key!r} (has {sorted(payload)})")
+        if not isinstance(payload[key], Mapping):
+            raise InvalidInput(f"checkpoint payload[{key!r}] is a "
+                               f"{type(payload[key]).__name__}: expected a mapping")
     config = from_dict(RunConfig, dict(payload["config"]), "checkpoint config")
+    if expected is not None:
+        require_same_networks(dict(payload["config"]), expected, "the checkpoint")
+    require_finite_tensors("checkpoint model", payload["model"])
+    require_finite_tensors("checkpoint agent", payload["agent"])
     model = make_model(config.model, config.physics, config.task)
     try:
         model.load_state_dict(payload["model"])
-    except (RuntimeError, KeyError) as err:
+    except (RuntimeError, KeyError, TypeError, ValueError) as err:
         raise InvalidInput(f"checkpoint model weights do not fit: {err}") from None
     model.eval()
     agent = TD3Agent(config.td3, config.seed)
-    agent.load_state_dict(payload["agent"])
+    try:
+        agent.load_state_dict(payload["agent"])
+    except InvalidInput:
+        raise
+    except (RuntimeError, KeyError, TypeError, ValueError, IndexError) as err:
+        raise InvalidInput(f"checkpoint agent state does not load: {type(err).__name__}: "
+                           f"{str(err)[:300]}") from None
     return model, agent, dict(payload["meta"])

@@ -77,8 +77,8 @@ class PlannerNode(Node):
         if self.params.checkpoint:
             try:
                 model, agent, meta = networks_from_payload(load_checkpoint(
-                    self.params.checkpoint))
-            except (CheckpointError, InvalidInput) as err:
+                    self.params.checkpoint), expected=run)
+            except (CheckpointError, InvalidInput, ConfigError) as err:
                 raise ConfigError(f"checkpoint = {self.params.checkpoint!r}: {err}") from None
             self.version = int(meta.get("version", 0))
             self.learner_step = int(meta.get("step", 0))
@@ -210,11 +210,12 @@ class PlannerNode(Node):
                 path = self._load_queue.pop()
             t0 = time.perf_counter()
             try:
-                model, agent, meta = networks_from_payload(load_checkpoint(path))
-            except (CheckpointError, InvalidInput, ConfigError, OSError) as err:
+                model, agent, meta = networks_from_payload(load_checkpoint(path),
+                                                           expected=self.run)
+            except Exception as err:  # noqa: BLE001 - any bad file: old weights, node alive
                 self.swap_failures += 1
                 self.get_logger().warning(f"checkpoint {path} not loaded, keeping version "
-                                          f"{self.version}: {err}")
+                                          f"{self.version}: {type(err).__name__}: {err}")
                 continue
             self.load_ms.add((time.perf_counter() - t0) * 1e3)
             with self._cond:

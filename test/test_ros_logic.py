@@ -749,3 +749,158 @@ def test_networks_from_a_learner_payload_plan_like_the_learner():
                                                                                   actions))
     with pytest.raises(InvalidInput, match="lacks 'agent'"):
         networks_from_payload({k: v for k, v in payload.items() if k != "agent"})
+
+
+# --------------------------------------------------------------------------- review 7: input
+
+def _small_payload(**config):
+    from rthcp_core.schedule import Learner
+    run = from_dict(RunConfig, {"td3": {"hidden_sizes": [16, 16]}, **config})
+    return run, Learner(run, capacity=50).checkpoint_payload(step=7, episode=1)
+
+
+@pytest.mark.parametrize("part", ["model", "actor", "optimizer"])
+def test_networks_from_payload_refuses_non_finite_weights_naming_the_tensor(part):
+    """A checksum-valid checkpoint of NaN weights was loaded and planned with: every score
+    NaN, so every plan a random +-4 V sample. Refused; the planner keeps its weights."""
+    _, payload = _small_payload()
+    if part == "model":
+        payload["model"]["net.0.weight"][1, 2] = float("nan")
+        where = r"checkpoint model\['net.0.weight'\] has 1 non-finite"
+    elif part == "actor":
+        payload["agent"]["actor"]["net.2.bias"][:] = float("inf")
+        where = r"checkpoint agent\['actor'\]\['net.2.bias'\] has 16 non-finite"
+    else:
+        payload["agent"]["critic_optimizer"]["param_groups"][0]["lr"] = 1e-3   # a float: fine
+        payload["agent"]["critic1"]["net.0.weight"][0, 0] = float("nan")
+        where = r"checkpoint agent\['critic1'\]\['net.0.weight'\]"
+    with pytest.raises(InvalidInput, match=where):
+        networks_from_payload(payload)
+
+
+def test_networks_from_payload_refuses_a_checkpoint_of_another_run_configuration():
+    """A TD3-baseline checkpoint (model never fitted), or one trained for 0.01 s and 8 V,
+    was planned with silently: with the planner's config given, ConfigError names each
+    field that differs and both values."""
+    planner_run, own = _small_payload()
+    networks_from_payload(own, expected=planner_run)
+    _, foreign = _small_payload(algorithm="td3", delay_steps=1, model={"kind": "mlp"},
+                                task={"period_s": 0.01, "max_voltage_v": 8.0})
+    with pytest.raises(ConfigError, match=r"algorithm = 'td3' there, 'rthcp' here; model.kind "
+                                          r"= 'mlp' there, 'hybrid' here; task.max_voltage_v = "
+                                          r"8.0 there, 4.0 here; task.period_s = 0.01 there"):
+        networks_from_payload(foreign, expected=planner_run)
+    _, wider = _small_payload(td3={"hidden_sizes": [32, 32]})
+    with pytest.raises(ConfigError, match=r"td3.hidden_sizes = \[32, 32\] there, \[16, 16\]"):
+        networks_from_payload(wider, expected=planner_run)
+    # the planner's own search settings are no property of the weights
+    tuned = from_dict(RunConfig, {"td3": {"hidden_sizes": [16, 16]},
+                                  "planner": {"population": 64, "elites": 8,
+                                              "policy_samples": 8}})
+    networks_from_payload(own, expected=tuned)
+
+
+@pytest.mark.parametrize("label, mutate", [
+    ("meta", lambda p: p.__setitem__("meta", 5)),
+    ("config", lambda p: p.__setitem__("config", [1, 2])),
+    ("model", lambda p: p.__setitem__("model", [1])),
+    ("last_actor_loss", lambda p: p["agent"].__setitem__("last_actor_loss", "x")),
+    ("generator", lambda p: p["agent"].__setitem__("generator", p["agent"]["generator"][:10])),
+    ("optimizer", lambda p: p["agent"].__setitem__("actor_optimizer",
+                                                   p["agent"]["critic_optimizer"])),
+])
+def test_networks_from_payload_refuses_malformed_parts_as_invalid_input(label, mutate):
+    """These raised TypeError / ValueError / RuntimeError, which ended the planner's loader
+    thread and so the planner node."""
+    import copy
+    _, payload = _small_payload()
+    payload = copy.deepcopy(payload)
+    mutate(payload)
+    with pytest.raises((InvalidInput, ConfigError)):
+        networks_from_payload(payload)
+
+
+@pytest.mark.parametrize("position, velocity, effort, message", [
+    ([0.0, 0.0], [0.0, 1e39], [0.0, 0.0], r"velocity of 'pendulum' = 1e\+39: beyond \+-500"),
+    ([0.0, 0.0], [1e20, 0.0], [0.0, 0.0], r"velocity of 'rotor' = 1e\+20: beyond \+-300"),
+    ([0.0, 1e7], [0.0, 0.0], [0.0, 0.0], r"position of 'pendulum' = 10000000.0: beyond"),
+    ([0.0, 0.0], [0.0, 0.0], [1e6, 0.0], r"effort of 'rotor' = 1000000.0: beyond \+-40"),
+])
+def test_joint_state_values_no_pendulum_can_have_are_refused_naming_them(position, velocity,
+                                                                         effort, message):
+    """Finite float64 values past float32 (1e39) or past what the fit survives (1e20 rad/s)
+    went into D_real and broke or NaN'd every later model fit; one sample is refused now."""
+    with pytest.raises(InvalidInput, match=message):
+        joint_state_sample(T0, ["rotor", "pendulum"], position, velocity, effort)
+    fast = joint_state_sample(T0, ["rotor", "pendulum"], [1.5, 600.0], [29.0, -49.0],
+                              [4.0, 0.0])        # a wound-up pendulum at the trip limits
+    assert fast.state[1] == 600.0
+
+
+def test_states_off_the_dt_grid_are_refused_not_joined():
+    """A second source 5 ms after each state: 19 ticks gave 38 transitions of 5 and 15 ms,
+    and the episode still read complete."""
+    builder = TransitionBuilder(TaskConfig())
+    builder.add_event(EpisodeEvent("start", 0, 0, T0))
+    for k in range(20):
+        builder.add_sample(_sample(k, [0, 0.1 * k, 0, 0], 1.0))
+        if k < 19:
+            builder.add_sample(JointSample(T0 + k * DT_NS + 5_000_000,
+                                           np.array([0.3, -0.2 * k, 0, 0]), -2.0))
+    builder.add_event(EpisodeEvent("end", 0, 19, T0 + 19 * DT_NS))
+    (episode,) = builder.pop_finished()
+    assert len(episode.transitions) == 19 and episode.complete
+    np.testing.assert_allclose([t.next_state[1] - t.state[1] for t in episode.transitions], 0.1)
+    assert builder.off_grid_samples == 19 and builder.refused_samples == 19
+
+
+def test_a_missing_tick_among_off_grid_states_still_reads_missing():
+    builder = TransitionBuilder(TaskConfig())
+    builder.add_event(EpisodeEvent("start", 0, 0, T0))
+    builder.add_event(EpisodeEvent("end", 0, 5, T0 + 5 * DT_NS))
+    for k in (0, 1, 2, 4, 5):                             # tick 3 lost ...
+        builder.add_sample(_sample(k, [0, 0, 0, 0], 1.0))
+    builder.add_sample(JointSample(T0 + DT_NS + 7_000_000, np.zeros(4), 1.0))   # ... + a stray
+    assert builder.pop_finished() == []                   # 6 stamps, but 5 on the grid
+    builder.add_sample(_sample(7, [0, 0, 0, 0], 1.0))
+    (episode,) = builder.pop_finished()
+    assert episode.missing_ticks == 1 and len(episode.transitions) == 3
+
+
+def test_a_restarted_schedule_shifts_the_grid_and_is_followed():
+    """A stalled sim bridge restarts its schedule: the stamps go on one period apart on a
+    shifted grid; those are states, not strays."""
+    builder = TransitionBuilder(TaskConfig())
+    builder.add_event(EpisodeEvent("start", 0, 0, T0))
+    stamps = [T0 + k * DT_NS for k in range(5)] + \
+        [T0 + 4 * DT_NS + 330_000_000 + k * DT_NS for k in range(5)]   # +16.5 periods
+    for stamp in stamps:
+        builder.add_sample(JointSample(stamp, np.zeros(4), 1.0))
+    builder.add_event(EpisodeEvent("end", 0, 25, stamps[-1]))
+    (episode,) = builder.pop_finished(final=True)
+    assert len(episode.transitions) == 8 and builder.off_grid_samples == 0
+
+
+def test_one_far_future_stamp_does_not_make_the_next_episodes_states_old():
+    """One state stamped an hour ahead moved the newest time for good: the next episode's
+    first state (recorded before its start record, in the previous split) was forgotten as
+    more than a second old, and that episode lost a tick."""
+    builder = TransitionBuilder(TaskConfig())
+    builder.add_event(EpisodeEvent("start", 0, 0, T0))
+    for k in range(50):
+        builder.add_sample(_sample(k, [0, 0, 0, 0], 1.0))
+    builder.add_event(EpisodeEvent("end", 0, 49, T0 + 49 * DT_NS))
+    builder.add_sample(JointSample(T0 + 3600 * 10**9, np.zeros(4), 1.0))   # the glitch
+    builder.add_sample(_sample(60, [0, 0, 0, 0], 1.0))
+    builder.pop_finished()                                  # end of the split
+    builder.add_event(EpisodeEvent("start", 1, 60, T0 + 60 * DT_NS))
+    for k in range(61, 110):
+        builder.add_sample(_sample(k, [0, 0, 0, 0], 1.0))
+    builder.add_event(EpisodeEvent("end", 1, 109, T0 + 109 * DT_NS))
+    (second,) = builder.pop_finished()
+    assert second.complete and len(second.transitions) == 49
+    builder.add_sample(JointSample(T0 + 7200 * 10**9, np.zeros(4), 1.0))   # another: counted
+    assert builder.lone_samples == 1
+    # time that really jumps (a bridge restarted an hour later) is confirmed by its next state
+    builder.add_sample(JointSample(T0 + 7200 * 10**9 + DT_NS, np.zeros(4), 1.0))
+    assert builder._newest_ns == T0 + 7200 * 10**9 + DT_NS and builder.lone_samples == 1
