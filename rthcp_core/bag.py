@@ -664,7 +664,67 @@ def read_metadata(directory: os.PathLike | str) -> dict | None:
             from None
     if not isinstance(info, dict):
         raise BagError(path, "rosbag2_bagfile_information is not a mapping")
+    _check_metadata_shape(path, info)
     return info
+
+
+#: metadata fields this module reads, and what each must be where present (rosbag2's own
+#: shapes); a wrong type raised TypeError deep in list_splits, which stopped every bag
+_METADATA_SHAPES = {"storage_identifier": (str, "a string"),
+                    "compression_format": (str, "a string"),
+                    "compression_mode": (str, "a string"),
+                    "relative_file_paths": (list, "a list of file names"),
+                    "files": (list, "a list of mappings"),
+                    "message_count": (int, "an integer"),
+                    "version": (int, "an integer")}
+
+
+def _check_metadata_shape(path: Path, info: dict) -> None:
+    """BagError naming the metadata file and the field whose value has the wrong shape."""
+    for name, (kind, what) in _METADATA_SHAPES.items():
+        value = info.get(name)
+        if value is None:
+            continue
+        if not isinstance(value, kind) or isinstance(value, bool):
+            raise BagError(path, f"rosbag2_bagfile_information.{name} = {value!r:.80}: must be "
+                                 f"{what}")
+    for i, name in enumerate(info.get("relative_file_paths") or []):
+        if not isinstance(name, str) or not name:
+            raise BagError(path, f"rosbag2_bagfile_information.relative_file_paths[{i}] = "
+                                 f"{name!r:.80}: must be a file name")
+    for i, entry in enumerate(info.get("files") or []):
+        if not isinstance(entry, dict) or not isinstance(entry.get("path"), str):
+            raise BagError(path, f"rosbag2_bagfile_information.files[{i}] = {entry!r:.80}: "
+                                 "must be a mapping with a path")
+
+
+#: split files of storage or compression this module cannot read (sqlite3, per-file zstd)
+_FOREIGN_SPLIT = re.compile(r"\.(db3|mcap\.[A-Za-z0-9]+)$")
+
+
+def _require_readable_storage(directory: Path, info: dict) -> None:
+    """BagError when the metadata says the bag is not plain mcap (it was found by its
+    metadata.yaml, and its files were ignored without a word): another storage plugin
+    (``-s sqlite3``), whole files compressed (``--compression-mode file``: ``*.mcap.zstd``)
+    or each message's data compressed (``--compression-mode message``)."""
+    files = [str(p) for p in info.get("relative_file_paths") or []]
+    shown = f" ({', '.join(files[:3])}{', ...' if len(files) > 3 else ''})" if files else ""
+    storage = info.get("storage_identifier") or STORAGE_ID
+    if storage != STORAGE_ID:
+        raise BagError(directory, f"storage_identifier {storage!r}{shown}: only "
+                                  f"{STORAGE_ID!r} bags can be read (ros2 bag record -s mcap)")
+    mode = (info.get("compression_mode") or "").upper()
+    compression = info.get("compression_format") or ""
+    if mode in ("FILE", "MESSAGE") and compression:
+        what = "each split file" if mode == "FILE" else "each message's data"
+        raise BagError(directory, f"compression_mode {mode} ({compression}){shown}: {what} is "
+                                  "compressed, which cannot be read here; record without "
+                                  "--compression-mode (mcap compresses its chunks itself) or "
+                                  "convert the bag (ros2 bag convert)")
+    for name in files:
+        if not name.endswith(".mcap"):
+            raise BagError(directory / name, "listed in metadata.yaml but not an .mcap split: "
+                                             "cannot be read")
 
 
 def _being_written(path: Path) -> bool:
@@ -716,8 +776,8 @@ def list_closed_splits(directory: os.PathLike | str,
     return [path for path, _ in list_splits(directory, stale_after_s)]
 
 
-def list_splits(directory: os.PathLike | str,
-                stale_after_s: float | None = None) -> list[tuple[Path, bool]]:
+def list_splits(directory: os.PathLike | str, stale_after_s: float | None = None,
+                notes: list[str] | None = None) -> list[tuple[Path, bool]]:
     """The bag's finished mcap files, oldest first, each with whether it is stale.
 
     A split is finished when metadata.yaml lists it or a newer split exists (how a running
@@ -725,13 +785,35 @@ def list_splits(directory: os.PathLike | str,
     flagged stale, once unmodified that long and no live writer has it (``_being_written``:
     its writer died), so the learner reads what a crash left: it ends early, read it with
     ``read_split_safely(..., keep_partial=True)``.
+
+    A metadata.yaml that cannot be read (not YAML, fields of the wrong type) hides no split:
+    they are listed as though there were none yet, by file order, and the problem goes to
+    ``notes`` (logged when none is given); so do split files of another storage found on
+    disk. Metadata that says the bag is not plain mcap raises BagError naming why.
     """
     directory = Path(directory)
     if not directory.is_dir():
         raise BagError(directory, "bag directory does not exist")
+
+    def note(text: str) -> None:
+        if notes is None:
+            import logging
+            logging.getLogger(__name__).warning("%s", text)
+        else:
+            notes.append(text)
+
     files = sorted((p for p in directory.iterdir() if p.suffix == ".mcap" and p.is_file()),
                    key=_split_sort_key)
-    info = read_metadata(directory)
+    try:
+        info = read_metadata(directory)
+    except BagError as err:
+        note(f"{err}; its splits are listed by file order instead")
+        info = None
+    if info is not None:
+        _require_readable_storage(directory, info)
+    for foreign in sorted(p.name for p in directory.iterdir() if _FOREIGN_SPLIT.search(p.name)):
+        note(f"{directory / foreign}: not a plain .mcap split (another storage or a "
+             "compressed file): skipped, cannot be read")
     listed = {Path(p).name for p in (info or {}).get("relative_file_paths") or []}
     closed = [(p, False) for i, p in enumerate(files)
               if p.name in listed or i < len(files) - 1]

@@ -78,6 +78,7 @@ class LearnerNode(Node):
         self.learned: set[str] = set()       # splits whose data the networks have seen
         self.replay_only: set[str] = set()   # from the checkpoint: refill, do not update
         self.splits_skipped = 0
+        self.bag_problems: dict[str, str] = {}   # bag -> why it (or a file) is not read
         self.splits_recovered = 0            # crash-left splits read as far as they go
         self.messages_recovered = 0
         self.states_refused = 0              # recorded joint states that fail the checks
@@ -136,14 +137,28 @@ class LearnerNode(Node):
                 self._stop.wait(self.params.poll_period_s)
 
     def _new_splits(self) -> list[tuple[Path, bool]]:
-        """(split, stale) not read yet; stale: left unfinished by a recorder that died."""
+        """(split, stale) not read yet; stale: left unfinished by a recorder that died.
+
+        A bag that cannot be listed (another storage, malformed metadata) is skipped alone
+        and counted (``bags_with_problems``); each bag's problem is logged when it appears
+        or changes, not on every poll (several a second)."""
         splits = []
         for bag in bag_directories(self.bag_root):
+            notes: list[str] = []
             try:
-                splits += list_splits(bag, stale_after_s=self.params.stale_split_s)
-            except BagError as err:
-                self.get_logger().warning(f"cannot list {bag}: {err}",
-                                          throttle_duration_sec=10.0)
+                splits += list_splits(bag, stale_after_s=self.params.stale_split_s,
+                                      notes=notes)
+            except Exception as err:  # noqa: BLE001 - one bag must not stop the others
+                notes.append(f"cannot list {bag}, skipped: "
+                             f"{'' if isinstance(err, BagError) else type(err).__name__ + ': '}"
+                             f"{err}")
+            problem = "; ".join(notes)
+            if problem and self.bag_problems.get(str(bag)) != problem:
+                self.get_logger().warning(problem)
+            if problem:
+                self.bag_problems[str(bag)] = problem
+            else:
+                self.bag_problems.pop(str(bag), None)
         return [(s, stale) for s, stale in splits if str(s.resolve()) not in self.processed]
 
     def _poll_once(self) -> bool:
@@ -268,6 +283,7 @@ class LearnerNode(Node):
                 "version": s.version, "checkpoint_version": self.announced_version,
                 "episodes": self.episodes, "splits_read": len(self.processed),
                 "splits_skipped": self.splits_skipped, "states_refused": self.states_refused,
+                "bags_with_problems": len(self.bag_problems),
                 "episode_records_refused": self.episode_records_refused,
                 "splits_recovered": self.splits_recovered,
                 "messages_recovered": self.messages_recovered,
@@ -280,6 +296,9 @@ class LearnerNode(Node):
         if self.splits_skipped:
             return (common.Diagnostics.WARN, f"{self.splits_skipped} damaged splits skipped",
                     values)
+        if self.bag_problems:
+            return (common.Diagnostics.WARN, f"{len(self.bag_problems)} bags not (all) "
+                    "readable", values)
         return common.Diagnostics.OK, f"version {self.learner.stats.version}", values
 
     def close(self) -> None:

@@ -435,3 +435,80 @@ def test_an_open_split_of_a_writer_that_takes_no_lock_is_not_stale(tmp_path):
         stream.close()
     os.utime(path, (old, old))
     assert list_splits(directory, stale_after_s=1.0) == [(path, True)]
+
+
+def _bag_with_metadata(directory, change):
+    with BagWriter(directory, topics(), split_on_episode=True) as writer:
+        write_episode(writer, 5)
+        writer.new_split()
+        write_episode(writer, 5, episode=1, first_tick=5)
+    meta = yaml.safe_load((directory / "metadata.yaml").read_text())
+    change(meta["rosbag2_bagfile_information"])
+    (directory / "metadata.yaml").write_text(yaml.safe_dump(meta))
+    return sorted(directory.glob("*.mcap"))
+
+
+@pytest.mark.parametrize("field, value, message", [
+    ("relative_file_paths", 5, r"relative_file_paths = 5: must be a list of file names"),
+    ("relative_file_paths", [1, 2], r"relative_file_paths\[0\] = 1: must be a file name"),
+    ("files", {"path": "x"}, r"files = \{'path': 'x'\}: must be a list"),
+    ("storage_identifier", 3, r"storage_identifier = 3: must be a string"),
+])
+def test_metadata_of_the_wrong_shape_is_a_bag_error_and_hides_no_split(tmp_path, field, value,
+                                                                       message):
+    """relative_file_paths: 5 raised TypeError in list_splits; the learner caught only
+    BagError, so that one bag stopped every bag from being read."""
+    directory = tmp_path / "bad"
+    splits = _bag_with_metadata(directory, lambda info: info.__setitem__(field, value))
+    with pytest.raises(BagError, match=message) as raised:
+        bag.read_metadata(directory)
+    assert "metadata.yaml" in str(raised.value)
+    notes = []
+    # listed as though no metadata were written yet: all but the newest, that one when stale
+    assert list_splits(directory, notes=notes) == [(splits[0], False)]
+    assert list_splits(directory, stale_after_s=0.0) == [(splits[0], False), (splits[1], True)]
+    assert len(notes) == 1 and re.search(message, notes[0]) and "file order" in notes[0]
+
+
+def test_metadata_that_is_not_yaml_hides_no_split(tmp_path):
+    directory = tmp_path / "broken"
+    splits = _bag_with_metadata(directory, lambda info: None)
+    (directory / "metadata.yaml").write_text("rosbag2_bagfile_information: {version: 9\n")
+    notes = []
+    assert list_splits(directory, stale_after_s=0.0, notes=notes) == [(splits[0], False),
+                                                                      (splits[1], True)]
+    assert "unreadable rosbag2 metadata" in notes[0]
+
+
+@pytest.mark.parametrize("change, message", [
+    (lambda info: info.update(compression_format="zstd", compression_mode="FILE",
+                              relative_file_paths=[p + ".zstd"
+                                                   for p in info["relative_file_paths"]]),
+     r"compression_mode FILE \(zstd\) \(foreign_0.mcap.zstd, foreign_1.mcap.zstd\): each "
+     r"split file is compressed"),
+    (lambda info: info.update(compression_format="zstd", compression_mode="MESSAGE"),
+     r"compression_mode MESSAGE \(zstd\).*each message's data is compressed"),
+    (lambda info: info.update(storage_identifier="sqlite3", relative_file_paths=["x_0.db3"]),
+     r"storage_identifier 'sqlite3' \(x_0.db3\): only 'mcap' bags can be read"),
+    (lambda info: info.update(relative_file_paths=["x_0.bin"]),
+     r"x_0.bin: listed in metadata.yaml but not an .mcap split"),
+])
+def test_a_bag_of_another_storage_or_compression_is_refused_saying_why(tmp_path, change,
+                                                                      message):
+    """Found by its metadata.yaml, it yielded no split and no word: every recorded
+    transition ignored with the learner's diagnostics OK."""
+    directory = tmp_path / "foreign"
+    _bag_with_metadata(directory, change)
+    with pytest.raises(BagError, match=message):
+        list_splits(directory)
+
+
+def test_split_files_of_another_storage_on_disk_are_noted_by_name(tmp_path):
+    directory = tmp_path / "rec"
+    directory.mkdir()
+    for name in ("rec_0.mcap.zstd", "rec_1.db3", "rec_2.mcap", "rec_3.mcap"):
+        (directory / name).write_bytes(b"")
+    notes = []
+    assert list_splits(directory, notes=notes) == [(directory / "rec_2.mcap", False)]
+    assert len(notes) == 2 and "rec_0.mcap.zstd: not a plain .mcap split" in notes[0] \
+        and "rec_1.db3" in notes[1]
