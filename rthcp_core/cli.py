@@ -13,8 +13,10 @@ import logging
 import sys
 from pathlib import Path
 
+from rthcp_core.checkpoint import CheckpointError
 from rthcp_core.config import ConfigError, RunConfig, load_config
 from rthcp_core.metrics import report_json
+from rthcp_core.validation import InvalidInput
 
 
 def _run_config(args) -> RunConfig:
@@ -195,6 +197,12 @@ def main(argv: list[str] | None = None) -> int:
         return args.func(args)
     except ConfigError as exc:
         print(f"rthcp: invalid configuration: {exc}", file=sys.stderr)
+        return 2
+    except CheckpointError as exc:      # missing, corrupt or foreign checkpoint file
+        print(f"rthcp: unusable checkpoint: {exc}", file=sys.stderr)
+        return 2
+    except InvalidInput as exc:         # a checkpoint's payload or data that does not fit
+        print(f"rthcp: invalid input: {exc}", file=sys.stderr)
         return 2
     except KeyboardInterrupt:
         print("rthcp: interrupted", file=sys.stderr)

@@ -404,7 +404,8 @@ def from_dict(cls: type, data: dict[str, Any], where: str = "") -> Any:
         raise ConfigError(f"{prefix} = {data!r}: must be a mapping")
     hints = typing.get_type_hints(cls)
     names = {f.name for f in dataclasses.fields(cls)}
-    unknown = sorted(set(data) - names)
+    # keys of mixed types (YAML 1.1 reads on/off/yes/no as booleans) do not sort together
+    unknown = sorted(set(data) - names, key=repr)
     if unknown:
         raise ConfigError(f"{prefix}: unknown key(s) {unknown}; known: {sorted(names)}")
     kwargs = {key: _coerce(hints[key], value, f"{prefix}.{key}") for key, value in data.items()}
@@ -416,6 +417,9 @@ def _coerce(hint: Any, value: Any, name: str) -> Any:
         return from_dict(hint, value, name)
     origin = typing.get_origin(hint)
     if origin is list:
+        if value is None:       # what a ROS parameter given as [] (no element type) reads as
+            raise ConfigError(f"{name} is empty or unset (None; a ROS parameter given as [] "
+                              "arrives so): must be a list of values")
         if not isinstance(value, list):
             raise ConfigError(f"{name} = {value!r}: must be a list")
         (item,) = typing.get_args(hint)
@@ -432,11 +436,18 @@ def _coerce(hint: Any, value: Any, name: str) -> Any:
     if hint is int:
         if isinstance(value, bool) or not isinstance(value, int):
             raise ConfigError(f"{name} = {value!r}: must be an integer")
+        if abs(value) >= 2 ** 63:   # torch, numpy and ROS parameters stop at 64 bits
+            raise ConfigError(f"{name} = {str(value)[:12]}... ({len(str(value))} digits): "
+                              "beyond the 64-bit integer range")
         return value
     if hint is float:
         if isinstance(value, bool) or not isinstance(value, (int, float)):
             raise ConfigError(f"{name} = {value!r}: must be a number")
-        return float(value)
+        try:
+            return float(value)
+        except OverflowError:
+            raise ConfigError(f"{name} = {str(value)[:12]}... ({len(str(value))} digits): "
+                              "beyond the range of a number (about 1.8e308)") from None
     if hint is str:
         if not isinstance(value, str):
             raise ConfigError(f"{name} = {value!r}: must be a string")
@@ -469,9 +480,18 @@ def load_config(path: str | Path | None = None, cls: type = RunConfig) -> Any:
         return cls()
     path = Path(path)
     try:
-        data = yaml.load(path.read_text(), Loader=_StrictLoader) or {}
+        data = yaml.load(path.read_text(encoding="utf-8"), Loader=_StrictLoader) or {}
     except FileNotFoundError:
         raise ConfigError(f"config file {str(path)!r}: not found") from None
+    except OSError as exc:      # a directory, no permission, an I/O error
+        raise ConfigError(f"config file {str(path)!r}: cannot be read "
+                          f"({exc.strerror or exc})") from None
+    except UnicodeDecodeError as exc:
+        raise ConfigError(f"config file {str(path)!r}: not UTF-8 text (byte {exc.start}: "
+                          f"{exc.reason})") from None
     except yaml.YAMLError as exc:
         raise ConfigError(f"config file {str(path)!r}: not valid YAML ({exc})") from None
+    except ValueError as exc:   # e.g. an integer of more digits than Python converts
+        raise ConfigError(f"config file {str(path)!r}: a value cannot be read ({exc})") \
+            from None
     return from_dict(cls, data, cls.__name__)

@@ -64,3 +64,14 @@ def test_counts_below_one_are_refused_by_the_parser(capsys):
         with pytest.raises(SystemExit):
             cli.main(argv)
         assert "must be at least 1" in capsys.readouterr().err
+
+
+def test_an_unusable_checkpoint_is_one_line_and_status_2_not_a_traceback(tmp_path, capsys):
+    """`rthcp evaluate missing.pt` ended in a CheckpointError traceback, status 1."""
+    assert cli.main(["evaluate", str(tmp_path / "missing.pt")]) == 2
+    err = capsys.readouterr().err
+    assert err.startswith("rthcp: unusable checkpoint: ") and "no such checkpoint file" in err
+    assert "Traceback" not in err and err.count("\n") == 1
+    (tmp_path / "junk.pt").write_bytes(b"not a checkpoint")
+    assert cli.main(["evaluate", str(tmp_path / "junk.pt")]) == 2
+    assert "not a readable checkpoint" in capsys.readouterr().err

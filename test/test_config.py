@@ -101,3 +101,34 @@ def test_int_fields_take_any_integer_and_the_yaml_messages_stay():
         from_dict(RunConfig, {"seed": True})
     with pytest.raises(ConfigError, match=r"RunConfig.task.period_s = True: must be a number$"):
         from_dict(RunConfig, {"task": {"period_s": True}})
+
+
+@pytest.mark.parametrize("write, message", [
+    (lambda p: p.mkdir(), r"config file '.*run': cannot be read \(Is a directory\)"),
+    (lambda p: p.write_bytes(b"\xff\xfe: 1\n"),
+     r"config file '.*run': not UTF-8 text \(byte 0: invalid start byte\)"),
+    (lambda p: p.write_text("on: 1\nfoo: 2\n"),      # YAML 1.1: 'on' is the bool True
+     r"RunConfig: unknown key\(s\) \['foo', True\]"),
+    (lambda p: p.write_text("task:\n  period_s: " + "9" * 400 + "\n"),
+     r"RunConfig.task.period_s = 999999999999\.\.\. \(400 digits\): beyond the range"),
+    (lambda p: p.write_text("seed: " + "9" * 30 + "\n"),
+     r"RunConfig.seed = 999999999999\.\.\. \(30 digits\): beyond the 64-bit"),
+    (lambda p: p.write_text("seed: " + "9" * 5000 + "\n"),    # more digits than int() takes
+     r"config file '.*run': a value cannot be read"),
+])
+def test_unreadable_config_files_are_config_errors_naming_the_file_or_key(tmp_path, write,
+                                                                          message):
+    """These ended in IsADirectoryError, UnicodeDecodeError, TypeError (sorting mixed keys)
+    and OverflowError tracebacks: a node exited 1 instead of 2 'invalid parameter'."""
+    path = tmp_path / "run"
+    write(path)
+    with pytest.raises(ConfigError, match=message):
+        load_config(path)
+
+
+def test_an_empty_list_parameter_is_named_as_empty_not_as_none():
+    """A ROS parameter given as [] has no element type and arrives as None: the message
+    read 'td3.hidden_sizes = None', not what was given."""
+    with pytest.raises(ConfigError, match=r"RunConfig.td3.hidden_sizes is empty or unset "
+                                          r"\(None; a ROS parameter given as \[\] arrives so\)"):
+        from_dict(RunConfig, {"td3": {"hidden_sizes": None}})

@@ -92,12 +92,11 @@ def test_cli_refuses_an_invalid_config_naming_it(tmp_path, capsys):
     assert "PlannerConfig.elites = 900" in capsys.readouterr().err
 
 
-def test_cli_refuses_a_corrupt_checkpoint(tmp_path):
-    from rthcp_core.checkpoint import CheckpointError
+def test_cli_refuses_a_corrupt_checkpoint(tmp_path, capsys):
     bad = tmp_path / "checkpoint_00000001.pt"
     bad.write_bytes(b"not a checkpoint")
-    with pytest.raises(CheckpointError, match="checkpoint_00000001.pt"):
-        cli.main(["evaluate", str(bad), "--output", str(tmp_path)])
+    assert cli.main(["evaluate", str(bad), "--output", str(tmp_path)]) == 2   # no traceback
+    assert "unusable checkpoint" in capsys.readouterr().err
 
 
 # A TD3 run of a few hundred 50-step ticks: seconds, for the resume bookkeeping tests.
