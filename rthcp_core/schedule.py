@@ -52,8 +52,8 @@ class LearnerStats:
 
 
 #: LearnerStats fields a checkpoint carries; the data sizes are re-read from the buffers
-_RESUMED_STATS = ("td3_updates", "model_fits", "failed_model_fits", "imagination_rounds", "last_critic_loss",
-                  "last_actor_loss", "last_model_loss", "update_seconds")
+_RESUMED_STATS = ("td3_updates", "model_fits", "failed_model_fits", "imagination_rounds",
+                  "last_critic_loss", "last_actor_loss", "last_model_loss", "update_seconds")
 
 
 #: config fields a checkpoint's weights depend on (a dotted name covers its whole section):
@@ -67,11 +67,12 @@ WEIGHTS_DEPEND_ON = ("algorithm", "task.period_s", "task.max_voltage_v", "task.r
                      "model.prior_substeps", "td3.hidden_sizes", "td3.gamma")
 
 
-def _flat(tree: Any, prefix: str = "") -> dict[str, Any]:
+def flat_config(tree: Any, prefix: str = "") -> dict[str, Any]:
+    """A nested config dict as {'section.field': value}."""
     flat: dict[str, Any] = {}
     for key, value in tree.items():
         if isinstance(value, dict):
-            flat.update(_flat(value, f"{prefix}{key}."))
+            flat.update(flat_config(value, f"{prefix}{key}."))
         else:
             flat[f"{prefix}{key}"] = value
     return flat
@@ -84,7 +85,7 @@ def require_same_networks(saved_config: Any, config: RunConfig, where: str) -> N
     if not isinstance(saved_config, dict):
         raise ConfigError(f"{where}: its config is a {type(saved_config).__name__}, not a "
                           "mapping: not a learner checkpoint")
-    saved, wanted = _flat(saved_config), _flat(to_dict(config))
+    saved, wanted = flat_config(saved_config), flat_config(to_dict(config))
     differ = sorted(key for key in saved.keys() & wanted.keys()
                     if any(key == f or key.startswith(f + ".") for f in WEIGHTS_DEPEND_ON)
                     and saved[key] != wanted[key])

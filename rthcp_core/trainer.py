@@ -27,7 +27,7 @@ from rthcp_core.metrics import episode_metrics, report_json, summarise
 from rthcp_core.planner import HybridPlanner
 from rthcp_core.plots import learning_curve, trajectory
 from rthcp_core.runner import DelayMDPRunner, empirical_inference_time
-from rthcp_core.schedule import Learner
+from rthcp_core.schedule import Learner, flat_config
 from rthcp_core.task import episode_seed
 from rthcp_core.twin import make_env
 
@@ -238,20 +238,10 @@ _RESUME_MAY_CHANGE = {"torch_threads", "schedule.total_steps", "schedule.eval_ev
                       "schedule.checkpoint_every", "schedule.stop_return"}
 
 
-def _flat(tree: dict, prefix: str = "") -> dict:
-    flat = {}
-    for key, value in tree.items():
-        if isinstance(value, dict):
-            flat.update(_flat(value, f"{prefix}{key}."))
-        else:
-            flat[f"{prefix}{key}"] = value
-    return flat
-
-
 def _require_same_run(payload: dict, config: RunConfig, ckpt: Path) -> None:
     """Refuse to resume a checkpoint into another experiment (config, algorithm, seed)."""
-    saved = _flat(payload.get("config") or {})
-    wanted = _flat(to_dict(config))
+    saved = flat_config(payload.get("config") or {})
+    wanted = flat_config(to_dict(config))
     if config.delay_steps == 0:     # calibrate: the run goes on with the d it trained with
         saved.pop("delay_steps", None)
         wanted.pop("delay_steps", None)

@@ -37,6 +37,7 @@ from rthcp_core.bag import BagError, decode_episode_event, decode_joint_state, l
     read_split_safely
 from rthcp_core.checkpoint import checkpoint_path, list_checkpoints, load_latest_checkpoint, \
     save_checkpoint
+from rthcp_core.config import ConfigError
 from rthcp_core.ros_logic import LearnerParams, TransitionBuilder, joint_state_sample
 from rthcp_core.schedule import Learner
 from rthcp_core.validation import InvalidInput
@@ -113,7 +114,11 @@ class LearnerNode(Node):
         if found is None:
             return None
         path, payload = found
-        meta = self.learner.load_payload(payload, with_replay=False)
+        try:
+            meta = self.learner.load_payload(payload, with_replay=False)
+        except (ConfigError, InvalidInput) as err:   # exit 2, saying which file to move
+            raise ConfigError(f"checkpoint_dir = {str(self.checkpoint_dir)!r}: its newest "
+                              f"checkpoint {path.name} cannot be resumed: {err}") from None
         ros = payload.get("ros") or {}
         self.replay_only = set(ros.get("learned_splits") or [])
         self.episodes = int(ros.get("episodes", 0))
@@ -283,6 +288,10 @@ class LearnerNode(Node):
                 "version": s.version, "checkpoint_version": self.announced_version,
                 "episodes": self.episodes, "splits_read": len(self.processed),
                 "splits_skipped": self.splits_skipped, "states_refused": self.states_refused,
+                "states_off_grid": self.builder.off_grid_samples,
+                "states_lone": self.builder.lone_samples,
+                "transitions_refused": s.refused_transitions,
+                "model_fits_failed": s.failed_model_fits,
                 "bags_with_problems": len(self.bag_problems),
                 "episode_records_refused": self.episode_records_refused,
                 "splits_recovered": self.splits_recovered,
