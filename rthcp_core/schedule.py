@@ -14,7 +14,7 @@ from __future__ import annotations
 import logging
 import time
 from dataclasses import dataclass
-from typing import Any
+from typing import Any, Callable
 
 import numpy as np
 import torch
@@ -85,17 +85,26 @@ def require_same_networks(saved_config: Any, config: RunConfig, where: str) -> N
     if not isinstance(saved_config, dict):
         raise ConfigError(f"{where}: its config is a {type(saved_config).__name__}, not a "
                           "mapping: not a learner checkpoint")
-    saved, wanted = flat_config(saved_config), flat_config(to_dict(config))
-    differ = sorted(key for key in saved.keys() & wanted.keys()
-                    if any(key == f or key.startswith(f + ".") for f in WEIGHTS_DEPEND_ON)
-                    and saved[key] != wanted[key])
-    if differ:
-        shown = "; ".join(f"{key} = {saved[key]!r} there, {wanted[key]!r} here"
-                          for key in differ[:5])
-        more = f" (and {len(differ) - 5} more)" if len(differ) > 5 else ""
-        raise ConfigError(f"{where} was trained under another configuration: {shown}{more}; "
+    shown = config_differences(
+        saved_config, config,
+        lambda key: any(key == f or key.startswith(f + ".") for f in WEIGHTS_DEPEND_ON))
+    if shown:
+        raise ConfigError(f"{where} was trained under another configuration: {shown}; "
                           "its weights mean nothing (or do not fit) here. Use the run "
                           "config it was trained with, or another checkpoint directory")
+
+
+def config_differences(saved_config: dict, config: RunConfig, compared: Callable[[str], bool],
+                       ignore: tuple[str, ...] = (), shown: int = 5) -> str:
+    """The fields ``compared`` selects whose values differ between a checkpoint's config and
+    ``config``, as "key = saved there, wanted here; ..." ("" when none differ). Keys only one
+    side has are fields older or newer code did not know: not compared."""
+    saved, wanted = flat_config(saved_config), flat_config(to_dict(config))
+    differ = sorted(key for key in saved.keys() & wanted.keys()
+                    if key not in ignore and compared(key) and saved[key] != wanted[key])
+    text = "; ".join(f"{key} = {saved[key]!r} there, {wanted[key]!r} here"
+                     for key in differ[:shown])
+    return text + (f" (and {len(differ) - shown} more)" if len(differ) > shown else "")
 
 
 def _due(step: int, last_step: int, every: int) -> bool:

@@ -27,7 +27,7 @@ from rthcp_core.metrics import episode_metrics, report_json, summarise
 from rthcp_core.planner import HybridPlanner
 from rthcp_core.plots import learning_curve, trajectory
 from rthcp_core.runner import DelayMDPRunner, empirical_inference_time
-from rthcp_core.schedule import Learner, flat_config
+from rthcp_core.schedule import Learner, config_differences
 from rthcp_core.task import episode_seed
 from rthcp_core.twin import make_env
 
@@ -240,19 +240,12 @@ _RESUME_MAY_CHANGE = {"torch_threads", "schedule.total_steps", "schedule.eval_ev
 
 def _require_same_run(payload: dict, config: RunConfig, ckpt: Path) -> None:
     """Refuse to resume a checkpoint into another experiment (config, algorithm, seed)."""
-    saved = flat_config(payload.get("config") or {})
-    wanted = flat_config(to_dict(config))
-    if config.delay_steps == 0:     # calibrate: the run goes on with the d it trained with
-        saved.pop("delay_steps", None)
-        wanted.pop("delay_steps", None)
-    # keys only one side has are fields older or newer code did not know: not compared
-    differ = sorted(key for key in saved.keys() & wanted.keys()
-                    if key not in _RESUME_MAY_CHANGE and saved[key] != wanted[key])
-    if differ:
-        shown = "; ".join(f"{key} = {saved[key]!r} there, {wanted[key]!r} now"
-                          for key in differ[:4])
-        more = f" (and {len(differ) - 4} more)" if len(differ) > 4 else ""
-        raise ConfigError(f"{ckpt} belongs to another run: {shown}{more}. Resume with the "
+    # a calibrated d (delay_steps 0) goes on with the d the run was calibrated to
+    ignore = ("delay_steps",) if config.delay_steps == 0 else ()
+    shown = config_differences(payload.get("config") or {}, config,
+                               lambda key: key not in _RESUME_MAY_CHANGE, ignore, shown=4)
+    if shown:
+        raise ConfigError(f"{ckpt} belongs to another run: {shown}. Resume with the "
                           "configuration it was trained with, or start afresh with --fresh "
                           "(the old run is kept in <output>/previous)")
 
