@@ -817,8 +817,8 @@ class TransitionBuilder:
             stamps = sorted(s for s in self._samples if start.stamp_ns <= s <= end.stamp_ns)
             expected = end.tick - start.tick + 1
             # off-grid extras must not make an episode look whole before its last ticks came
-            if not (len(self._on_grid(stamps)) >= expected or self._newest_ns > end.stamp_ns
-                    or final):
+            if not (self._newest_ns > end.stamp_ns or final
+                    or len(self._on_grid(stamps)) >= expected):
                 continue
             del self._ends[(end.episode, end.stamp_ns)]
             self._emit(out, key, start, end, stamps, expected)

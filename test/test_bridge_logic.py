@@ -60,6 +60,15 @@ def logic_for(backend=None, task=None, safety=None, simulated=True, **kwargs) ->
                        simulated=simulated, **kwargs)
 
 
+def twin_logic(**kwargs) -> BridgeLogic:
+    """BridgeLogic on an open twin, its first episode started (one tick done)."""
+    sim = SimBackend(seed=0)
+    sim.open()
+    logic = logic_for(sim, **kwargs)
+    logic.tick(0.0)
+    return logic
+
+
 def run(logic, n, command_v=None):
     """``n`` ticks, commanding ``command_v`` after each (as the executor would)."""
     outcomes = []
@@ -278,10 +287,7 @@ def test_a_device_keeps_an_unchanged_voltage_alive_after_the_publish_and_a_comma
 
 
 def test_a_twin_state_carries_the_voltage_it_was_stepped_with_not_a_later_command():
-    sim = SimBackend(seed=0)
-    sim.open()
-    logic = logic_for(sim)
-    logic.tick(0.0)
+    logic = twin_logic()
     logic.command(1.0)
     sample = logic.read(0.0)                  # stepped with 1.0 V
     logic.command(2.0)                        # the next command, landing before on_sample
@@ -290,25 +296,19 @@ def test_a_twin_state_carries_the_voltage_it_was_stepped_with_not_a_later_comman
 
 
 def test_a_command_older_than_the_timeout_is_replaced_by_0_v():
-    sim = SimBackend(seed=0)
-    sim.open()
-    logic = logic_for(sim)
-    logic.tick(0.0)
+    logic = twin_logic()
     logic.command(1.0)
     written = [logic.tick(0.0) for _ in range(4)]
     assert [t.voltage_v for t in written] == [1.0, 1.0, 0.0, 0.0]
     assert written[2].reason == COMMAND_TIMEOUT and logic.safety.trips[COMMAND_TIMEOUT] == 1
-    assert sim._voltage_v == 0.0
+    assert logic.backend._voltage_v == 0.0
     assert logic.stale_ticks == 3          # episode ticks stepped without a new command
 
 
 def test_an_over_voltage_command_is_refused_to_0_v_or_clamped():
-    sim = SimBackend(seed=0)
-    sim.open()
-    logic = logic_for(sim)
-    logic.tick(0.0)
+    logic = twin_logic()
     logic.command(2.0)
-    assert logic.command(9.0) == (0.0, OVER_VOLTAGE) and sim._voltage_v == 0.0
+    assert logic.command(9.0) == (0.0, OVER_VOLTAGE) and logic.backend._voltage_v == 0.0
     assert logic.tick(0.0).voltage_v == 0.0
     clamp = logic_for(Scripted(), safety=SafetyConfig(over_voltage="clamp"))
     clamp.tick(0.0)
