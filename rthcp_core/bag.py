@@ -14,6 +14,7 @@ from __future__ import annotations
 import fcntl
 import functools
 import json
+import logging
 import math
 import os
 import re
@@ -797,7 +798,6 @@ def list_splits(directory: os.PathLike | str, stale_after_s: float | None = None
 
     def note(text: str) -> None:
         if notes is None:
-            import logging
             logging.getLogger(__name__).warning("%s", text)
         else:
             notes.append(text)
