@@ -23,7 +23,7 @@ import threading
 import time
 from dataclasses import dataclass
 from pathlib import Path
-from typing import Iterable, Iterator, Mapping, Sequence
+from typing import Callable, Iterable, Iterator, Mapping, Sequence
 
 import numpy as np
 import yaml
@@ -825,6 +825,55 @@ def list_splits(directory: os.PathLike | str, stale_after_s: float | None = None
         if age_s >= stale_after_s and not _being_written(files[-1]):
             closed.append((files[-1], True))
     return closed
+
+
+def bag_directories(root: Path) -> list[Path]:
+    """``root`` itself if it is a bag, else its sub-directories that are bags (by name)."""
+    if not root.is_dir():
+        return []
+    if (root / "metadata.yaml").exists() or any(root.glob("*.mcap")):
+        return [root]
+    return sorted(p for p in root.iterdir()
+                  if p.is_dir() and ((p / "metadata.yaml").exists() or any(p.glob("*.mcap"))))
+
+
+class BagScanner:
+    """The splits under ``root`` (a bag, or a directory of bags) not read yet, bag by bag.
+
+    One bag that cannot be listed (another storage, malformed metadata, any error) is
+    skipped alone: its problem is kept in ``problems`` (bag -> why) and passed to ``warn``
+    when it appears or changes, not on every scan (a learner scans several times a second).
+    A bag whose problem is gone (fixed, or deleted) leaves ``problems``.
+    """
+
+    def __init__(self, root: os.PathLike | str, stale_after_s: float | None,
+                 warn: Callable[[str], None]):
+        self.root = Path(root)
+        self.stale_after_s = stale_after_s
+        self.warn = warn
+        self.problems: dict[str, str] = {}
+
+    def new_splits(self, processed: set[str]) -> list[tuple[Path, bool]]:
+        """(split, stale) whose resolved path is not in ``processed``; stale: left
+        unfinished by a recorder that died (``list_splits``)."""
+        splits: list[tuple[Path, bool]] = []
+        for directory in bag_directories(self.root):
+            notes: list[str] = []
+            try:
+                splits += list_splits(directory, stale_after_s=self.stale_after_s,
+                                      notes=notes)
+            except Exception as err:  # noqa: BLE001 - one bag must not stop the others
+                kind = "" if isinstance(err, BagError) else f"{type(err).__name__}: "
+                notes.append(f"cannot list {directory}, skipped: {kind}{err}")
+            problem, key = "; ".join(notes), str(directory)
+            if problem and self.problems.get(key) != problem:
+                self.warn(problem)
+            if problem:
+                self.problems[key] = problem
+            else:
+                self.problems.pop(key, None)
+        return [(split, stale) for split, stale in splits
+                if str(split.resolve()) not in processed]
 
 
 def read_messages(mcap_path: os.PathLike | str, topics: Iterable[str] | None = None

@@ -33,7 +33,7 @@ import torch
 from rclpy.node import Node
 from std_msgs.msg import String
 
-from rthcp_core.bag import BagError, decode_episode_event, decode_joint_state, list_splits, \
+from rthcp_core.bag import BagScanner, decode_episode_event, decode_joint_state, \
     read_split_safely
 from rthcp_core.checkpoint import checkpoint_path, list_checkpoints, load_latest_checkpoint, \
     save_checkpoint
@@ -49,16 +49,6 @@ RUN_SECTIONS = ["algorithm", "seed", "torch_threads", "task", "physics", "model"
 TOPICS = (common.JOINT_STATES, common.EPISODE)
 EPISODE_FIELDS = ["episode", "evaluation", "terminated", "transitions", "return", "step",
                   "version", "wall_s"]
-
-
-def bag_directories(root: Path) -> list[Path]:
-    """``root`` itself if it is a bag, else its sub-directories that are bags (by name)."""
-    if not root.is_dir():
-        return []
-    if (root / "metadata.yaml").exists() or any(root.glob("*.mcap")):
-        return [root]
-    return sorted(p for p in root.iterdir()
-                  if p.is_dir() and ((p / "metadata.yaml").exists() or any(p.glob("*.mcap"))))
 
 
 class LearnerNode(Node):
@@ -79,7 +69,8 @@ class LearnerNode(Node):
         self.learned: set[str] = set()       # splits whose data the networks have seen
         self.replay_only: set[str] = set()   # from the checkpoint: refill, do not update
         self.splits_skipped = 0
-        self.bag_problems: dict[str, str] = {}   # bag -> why it (or a file) is not read
+        # bags skipped or partly read: counted (bags_with_problems), each named once
+        self.scanner = BagScanner(self.bag_root, p.stale_split_s, self.get_logger().warning)
         self.splits_recovered = 0            # crash-left splits read as far as they go
         self.messages_recovered = 0
         self.states_refused = 0              # recorded joint states that fail the checks
@@ -141,33 +132,8 @@ class LearnerNode(Node):
             if not progressed:
                 self._stop.wait(self.params.poll_period_s)
 
-    def _new_splits(self) -> list[tuple[Path, bool]]:
-        """(split, stale) not read yet; stale: left unfinished by a recorder that died.
-
-        A bag that cannot be listed (another storage, malformed metadata) is skipped alone
-        and counted (``bags_with_problems``); each bag's problem is logged when it appears
-        or changes, not on every poll (several a second)."""
-        splits = []
-        for bag in bag_directories(self.bag_root):
-            notes: list[str] = []
-            try:
-                splits += list_splits(bag, stale_after_s=self.params.stale_split_s,
-                                      notes=notes)
-            except Exception as err:  # noqa: BLE001 - one bag must not stop the others
-                notes.append(f"cannot list {bag}, skipped: "
-                             f"{'' if isinstance(err, BagError) else type(err).__name__ + ': '}"
-                             f"{err}")
-            problem = "; ".join(notes)
-            if problem and self.bag_problems.get(str(bag)) != problem:
-                self.get_logger().warning(problem)
-            if problem:
-                self.bag_problems[str(bag)] = problem
-            else:
-                self.bag_problems.pop(str(bag), None)
-        return [(s, stale) for s, stale in splits if str(s.resolve()) not in self.processed]
-
     def _poll_once(self) -> bool:
-        splits = self._new_splits()
+        splits = self.scanner.new_splits(self.processed)
         for split, stale in splits:
             if self._stop.is_set():
                 return True
@@ -292,7 +258,7 @@ class LearnerNode(Node):
                 "states_lone": self.builder.lone_samples,
                 "transitions_refused": s.refused_transitions,
                 "model_fits_failed": s.failed_model_fits,
-                "bags_with_problems": len(self.bag_problems),
+                "bags_with_problems": len(self.scanner.problems),
                 "episode_records_refused": self.episode_records_refused,
                 "splits_recovered": self.splits_recovered,
                 "messages_recovered": self.messages_recovered,
@@ -305,8 +271,8 @@ class LearnerNode(Node):
         if self.splits_skipped:
             return (common.Diagnostics.WARN, f"{self.splits_skipped} damaged splits skipped",
                     values)
-        if self.bag_problems:
-            return (common.Diagnostics.WARN, f"{len(self.bag_problems)} bags not (all) "
+        if self.scanner.problems:
+            return (common.Diagnostics.WARN, f"{len(self.scanner.problems)} bags not (all) "
                     "readable", values)
         return common.Diagnostics.OK, f"version {self.learner.stats.version}", values
 

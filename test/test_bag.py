@@ -512,3 +512,52 @@ def test_split_files_of_another_storage_on_disk_are_noted_by_name(tmp_path):
     assert list_splits(directory, notes=notes) == [(directory / "rec_2.mcap", False)]
     assert len(notes) == 2 and "rec_0.mcap.zstd: not a plain .mcap split" in notes[0] \
         and "rec_1.db3" in notes[1]
+
+
+def _two_split_bag(directory: Path, episode0: int = 0) -> None:
+    with BagWriter(directory, topics(), split_on_episode=True) as writer:
+        for episode in (episode0, episode0 + 1):
+            writer.new_split()
+            write_episode(writer, 5, episode=episode, first_tick=10 * episode)
+
+
+def test_one_bag_that_cannot_be_listed_stops_no_other(tmp_path, monkeypatch):
+    """relative_file_paths: 5 in one bag's metadata raised TypeError out of list_splits; the
+    learner caught only BagError, logged it three times a second, and read no bag at all."""
+    _two_split_bag(tmp_path / "a_good")
+    _two_split_bag(tmp_path / "b_bad", episode0=2)
+    real = bag.list_splits
+
+    def list_splits(directory, **kwargs):
+        if Path(directory).name == "b_bad":
+            raise TypeError("'int' object is not iterable")
+        return real(directory, **kwargs)
+
+    monkeypatch.setattr(bag, "list_splits", list_splits)
+    warnings: list[str] = []
+    scanner = bag.BagScanner(tmp_path, 3600.0, warnings.append)
+    for _ in range(3):                                  # three polls
+        splits = scanner.new_splits(processed=set())
+    assert [s.name for s, _ in splits] == ["a_good_0.mcap", "a_good_1.mcap"]
+    assert list(scanner.problems) == [str(tmp_path / "b_bad")]
+    assert len(warnings) == 1 and "b_bad, skipped: TypeError: 'int' object is not iterable" \
+        in warnings[0]
+    read = {str(splits[0][0].resolve())}
+    assert [s.name for s, _ in scanner.new_splits(processed=read)] == ["a_good_1.mcap"]
+
+
+def test_a_bag_of_another_compression_is_counted_and_named_until_it_is_gone(tmp_path):
+    _two_split_bag(tmp_path / "a_good")
+    foreign = tmp_path / "b_zstd"
+    _two_split_bag(foreign, episode0=2)
+    meta = yaml.safe_load((foreign / "metadata.yaml").read_text())
+    meta["rosbag2_bagfile_information"].update(compression_format="zstd",
+                                               compression_mode="FILE")
+    (foreign / "metadata.yaml").write_text(yaml.safe_dump(meta))
+    warnings: list[str] = []
+    scanner = bag.BagScanner(tmp_path, 3600.0, warnings.append)
+    assert len(scanner.new_splits(processed=set())) == 2
+    assert len(scanner.problems) == 1 and "compression_mode FILE (zstd)" in warnings[0]
+    (foreign / "metadata.yaml").unlink()              # fixed (or gone): no longer counted
+    scanner.new_splits(processed=set())
+    assert scanner.problems == {}
