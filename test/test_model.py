@@ -390,3 +390,31 @@ def test_a_fit_whose_loss_goes_non_finite_is_refused_and_leaves_the_model_as_it_
                        ModelConfig(kind=kind, max_fit_steps=5, batch_size=16),
                        generator=torch.Generator().manual_seed(0))
     assert np.isfinite(result["pred_loss_last"])
+
+
+def test_a_fit_that_ends_with_non_finite_weights_is_refused_and_restored(monkeypatch):
+    """Every loss finite, but the last Adam step overflows a weight: the check after the fit
+    (not the per-step loss check) must refuse it and bring the weights from before back."""
+    from rthcp_core.model import FitDiverged
+    model = _perturbed("hybrid")
+    before = {k: v.clone() for k, v in model.state_dict().items()}
+    steps_taken = []
+    real_step = torch.optim.Adam.step
+
+    def step(self, *args, **kwargs):
+        out = real_step(self, *args, **kwargs)
+        steps_taken.append(1)
+        if len(steps_taken) == 3:                # the last of max_fit_steps = 3
+            with torch.no_grad():
+                self.param_groups[0]["params"][0].view(-1)[0] = float("inf")
+        return out
+
+    monkeypatch.setattr(torch.optim.Adam, "step", step)
+    states, actions = _states(64).numpy(), _actions(64).numpy()
+    with pytest.raises(FitDiverged, match=r"not finite after 3 steps"):
+        fit_model(model, states, actions, states + 0.01,
+                  ModelConfig(max_fit_steps=3, batch_size=16),
+                  generator=torch.Generator().manual_seed(0))
+    assert len(steps_taken) == 3
+    for name, value in model.state_dict().items():
+        torch.testing.assert_close(value, before[name], rtol=0, atol=0, msg=name)
