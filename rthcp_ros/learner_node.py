@@ -153,8 +153,13 @@ class LearnerNode(Node):
                 episodes += self.builder.close_open(newest_ns)
                 self.splits_recovered += 1
                 self.messages_recovered += len(messages)
+                # a cut file: its recorder died; a whole one: nothing listed it (the recorder
+                # died before its metadata, or the metadata cannot be read)
+                why = ("left unfinished by a recorder that died" if warning else
+                       "complete but listed by no metadata.yaml, and untouched for "
+                       f"{self.params.stale_split_s} s")
                 self.get_logger().warning(
-                    f"{split}: left unfinished by a recorder that died; recovered "
+                    f"{split}: {why}; recovered "
                     f"{len(messages)} messages, {sum(len(e.transitions) for e in episodes)} "
                     f"transitions ({sum(e.truncated for e in episodes)} episodes cut short)"
                     + (f" [{warning}]" if warning else ""))
