@@ -34,7 +34,7 @@ import numpy as np
 
 from rthcp_core import task as task_fn
 from rthcp_core.action_buffer import ActionBuffer, SubmitResult
-from rthcp_core.config import ConfigError, TaskConfig, _positive, _require
+from rthcp_core.config import ConfigError, SafetyConfig, TaskConfig, _positive, _require
 from rthcp_core.topics import MESSAGE_TYPES
 from rthcp_core.validation import InvalidInput
 
@@ -70,27 +70,23 @@ def _field_array(field_name: str, values: Any, count: int, allow_empty: bool) ->
     return array
 
 
-def _safety_bounds() -> dict[str, float]:
-    from rthcp_core.config import SafetyConfig
-    safety = SafetyConfig()
-    return {"rotor velocity": 10 * safety.rotor_velocity_limit_rad_s,
-            "pendulum velocity": 10 * safety.pendulum_velocity_limit_rad_s,
-            "rotor effort": 10 * safety.max_voltage_v}
-
-
+_SAFETY_DEFAULTS = SafetyConfig()
 #: |value| beyond these is no measurement of this pendulum: 10x the bridge's trip limits
 #: (SafetyConfig: 30 and 50 rad/s, 4 V) and a thousand turns of either angle (unwrapped).
 #: A corrupt or foreign message that passes as finite float64 (1e20 or 1e39 rad/s) is
 #: refused here, one sample, instead of turning the float32 model fit NaN or inf later.
-JOINT_STATE_BOUNDS = {"rotor position": 2000 * math.pi, "pendulum position": 2000 * math.pi,
-                      **_safety_bounds()}
+#: In state order (theta, alpha, theta_dot, alpha_dot): one comparison per message.
+STATE_BOUNDS = np.array([2000 * math.pi, 2000 * math.pi,
+                         10 * _SAFETY_DEFAULTS.rotor_velocity_limit_rad_s,
+                         10 * _SAFETY_DEFAULTS.pendulum_velocity_limit_rad_s])
+EFFORT_BOUND_V = 10 * _SAFETY_DEFAULTS.max_voltage_v
+_STATE_FIELDS = (("position", "rotor"), ("position", "pendulum"),
+                 ("velocity", "rotor"), ("velocity", "pendulum"))
 
 
-def _require_bounded(field_name: str, joint: str, value: float) -> None:
-    bound = JOINT_STATE_BOUNDS.get(f"{joint} {field_name}")
-    if bound is not None and abs(value) > bound:
-        raise InvalidInput(f"JointState.{field_name} of {joint!r} = {value!r}: beyond "
-                           f"+-{bound:g}, no measurement of this pendulum")
+def _beyond(field_name: str, joint: str, value: float, bound: float) -> InvalidInput:
+    return InvalidInput(f"JointState.{field_name} of {joint!r} = {value!r}: beyond "
+                        f"+-{bound:g}, no measurement of this pendulum")
 
 
 def joint_state_sample(stamp_ns: int, names: Sequence[str], position: Any, velocity: Any,
@@ -99,7 +95,8 @@ def joint_state_sample(stamp_ns: int, names: Sequence[str], position: Any, veloc
 
     ``effort`` may be empty (a publisher that does not report voltages); then
     ``applied_voltage_v`` is None and the learner cannot use the sample as an action.
-    Values beyond ``JOINT_STATE_BOUNDS`` (no measurement of this pendulum) are refused.
+    Values beyond ``STATE_BOUNDS`` / ``EFFORT_BOUND_V`` (no measurement of this pendulum)
+    are refused.
     """
     names = [str(n) for n in names]
     if sorted(names) != sorted(JOINT_NAMES):
@@ -112,11 +109,12 @@ def joint_state_sample(stamp_ns: int, names: Sequence[str], position: Any, veloc
     order = [names.index(n) for n in JOINT_NAMES]
     state = np.array([pos[order[0]], pos[order[1]], vel[order[0]], vel[order[1]]])
     voltage = float(eff[order[0]]) if eff.size else None
-    for joint, i in zip(JOINT_NAMES, order):
-        _require_bounded("position", joint, float(pos[i]))
-        _require_bounded("velocity", joint, float(vel[i]))
-    if voltage is not None:
-        _require_bounded("effort", "rotor", voltage)
+    beyond = np.flatnonzero(np.abs(state) > STATE_BOUNDS)
+    if beyond.size:
+        i = int(beyond[0])
+        raise _beyond(*_STATE_FIELDS[i], float(state[i]), float(STATE_BOUNDS[i]))
+    if voltage is not None and abs(voltage) > EFFORT_BOUND_V:
+        raise _beyond("effort", "rotor", voltage, EFFORT_BOUND_V)
     return JointSample(int(stamp_ns), state, voltage)
 
 
