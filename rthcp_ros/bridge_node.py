@@ -91,7 +91,7 @@ class BridgeNode(Node):
                                  eval_every=self.params.eval_every, logger=self.get_logger())
         self.safety = self.logic.safety
         try:
-            self.backend.open()
+            self.logic.backend.open()
         except Exception as err:  # noqa: BLE001 - DeviceError, OSError: say which device
             where = (f"serial.port = {extras['serial'].port!r}" if self.params.backend == "serial"
                      else f"backend = {self.params.backend!r}")
@@ -136,17 +136,6 @@ class BridgeNode(Node):
             if best is None or after - before < best[0]:
                 best = (after - before, ros_ns - (before + after) // 2)
         return best[1]
-
-    # state BridgeLogic holds, under the node's old names (test/ros/test_bridge_sim sets them)
-    backend = property(lambda self: self.logic.backend,
-                       lambda self, value: setattr(self.logic, "backend", value))
-    phase = property(lambda self: self.logic.phase,
-                     lambda self, value: setattr(self.logic, "phase", value))
-    episode = property(lambda self: self.logic.episode,
-                       lambda self, value: setattr(self.logic, "episode", value))
-    episode_tick = property(lambda self: self.logic.episode_tick)
-    _written_v = property(lambda self: self.logic.written_v,
-                          lambda self, value: setattr(self.logic, "written_v", value))
 
     # ---------------------------------------------------------------- callbacks
 
@@ -231,7 +220,7 @@ class BridgeNode(Node):
         deadline = time.monotonic() + duration_s
         while (left_s := deadline - time.monotonic()) > 0:
             with self._lock:
-                sample = self.backend.read(left_s)
+                sample = self.logic.backend.read(left_s)
             self.states_dropped_waiting += sample is not None
 
     def _tick_once(self, timeout_s: float, wake_s: float | None,
@@ -352,7 +341,7 @@ class BridgeNode(Node):
                    "last_error", "last_fault")
 
     def serial_values(self) -> dict:
-        diag = self.backend.diagnostics()
+        diag = self.logic.backend.diagnostics()
         values = {f"serial_{key}": diag[key] for key in self.SERIAL_KEYS}
         values["serial_parser_errors"] = diag["parser"]["errors"]
         return values
@@ -367,14 +356,14 @@ class BridgeNode(Node):
                     f"{values['serial_outage_cause'] or values['serial_last_error']}", values)
         if self.safety.tripped:
             return common.Diagnostics.WARN, f"safety trip: {self.safety.tripped}", values
-        return common.Diagnostics.OK, f"{self.phase} {self.episode}", values
+        return common.Diagnostics.OK, f"{self.logic.phase} {self.logic.episode}", values
 
     def close(self) -> None:
         self._stop.set()
         if self._thread.is_alive():
             self._thread.join(timeout=1.0)
         try:
-            self.backend.close()   # 0 V first, then release
+            self.logic.backend.close()   # 0 V first, then release
         finally:
             self._end_running_episode("bridge stopped")
         # reliable delivery of the last states and records before the writers go away

@@ -28,10 +28,10 @@ def bridge():
 def test_a_command_arriving_while_the_twin_steps_is_not_published_as_its_voltage(bridge):
     from std_msgs.msg import Float64MultiArray
     stepped, published, late = [], [], []
-    read = bridge.backend.read
+    read = bridge.logic.backend.read
 
     def read_with_a_late_command(timeout_s):
-        stepped.append(bridge.backend._voltage_v)            # what env.step is driven with
+        stepped.append(bridge.logic.backend._voltage_v)            # what env.step is driven with
         sample = read(timeout_s)
         # the executor's command for the previous state, 20 ms late, lands mid-step
         command = threading.Thread(target=bridge.on_command, args=(
@@ -41,7 +41,7 @@ def test_a_command_arriving_while_the_twin_steps_is_not_published_as_its_voltage
         late.append(command)
         return sample
 
-    bridge.backend.read = read_with_a_late_command
+    bridge.logic.backend.read = read_with_a_late_command
     bridge._publish_state = lambda stamp_ns, state, applied_v: published.append(applied_v)
     for _ in range(5):
         bridge._tick_once(0.0, time.monotonic())
@@ -55,17 +55,17 @@ def test_a_command_arriving_while_the_twin_steps_is_not_published_as_its_voltage
 def test_a_dead_tick_thread_leaves_0_v_and_an_error_on_diagnostics(bridge):
     # it said OK ("episode 0") while no joint state was published any more
     assert bridge.collect()[0] == bridge.diagnostics.OK
-    bridge.backend.write(2.0)
-    bridge._written_v = 2.0
+    bridge.logic.backend.write(2.0)
+    bridge.logic.written_v = 2.0
 
     def broken_read(timeout_s):
         raise RuntimeError("twin exploded")
 
-    bridge.backend.read = broken_read
+    bridge.logic.backend.read = broken_read
     bridge._stop.clear()
     with pytest.raises(RuntimeError, match="twin exploded"):
         bridge._loop()
-    assert bridge.backend._voltage_v == 0.0
+    assert bridge.logic.backend._voltage_v == 0.0
     level, message, values = bridge.collect()
     assert level == bridge.diagnostics.ERROR and "twin exploded" in message
     assert values["tick_error"] == "RuntimeError: twin exploded"
@@ -77,7 +77,7 @@ def test_stopping_the_bridge_mid_episode_publishes_a_truncated_end_record(bridge
     events, stamps = [], []
     bridge._publish_event = events.append
     bridge._publish_state = lambda stamp_ns, state, applied_v: stamps.append(stamp_ns)
-    bridge.phase = "start"                  # the next tick begins an episode
+    bridge.logic.phase = "start"                  # the next tick begins an episode
     for _ in range(5):
         bridge._tick_once(0.0, time.monotonic())
     assert [e.event for e in events] == ["start"]
@@ -112,19 +112,19 @@ class _HomingRobot:
 def test_a_reset_call_while_homing_is_ignored_and_does_not_end_the_next_episode(bridge):
     # the request survived homing: the next episode ended at its first tick
     from std_srvs.srv import Trigger
-    bridge.backend = _HomingRobot()
+    bridge.logic.backend = _HomingRobot()
     events = []
     bridge._publish_event = events.append
     bridge._publish_state = lambda *args: None
-    bridge.phase, bridge.episode = "start", 0   # the tick thread may have begun one already
+    bridge.logic.phase, bridge.logic.episode = "start", 0   # the tick thread may have begun one already
     answers = []
     for i in range(60):
-        if i == 10 or (bridge.phase == "homing" and len(answers) == 1):
+        if i == 10 or (bridge.logic.phase == "homing" and len(answers) == 1):
             answers.append(bridge.on_reset(Trigger.Request(), Trigger.Response()).message)
         bridge._tick_once(0.0, time.monotonic())
     assert answers[0].startswith("episode 0 ends") and answers[1].startswith("ignored"), answers
     assert [(e.event, e.episode) for e in events] == [("start", 0), ("end", 0), ("start", 1)]
-    assert bridge.phase == "episode" and bridge.episode_tick > 10
+    assert bridge.logic.phase == "episode" and bridge.logic.episode_tick > 10
 
 
 def test_a_late_sim_tick_thread_catches_up_one_state_per_slot(bridge, monkeypatch):
@@ -173,10 +173,10 @@ def test_a_device_streaming_while_the_bridge_waits_for_subscribers_is_drained(br
             time.sleep(min(timeout_s, 0.02))
             return object()
 
-    sim_params, sim_backend = bridge.params, bridge.backend
+    sim_params, sim_backend = bridge.params, bridge.logic.backend
     bridge.params = dataclasses.replace(bridge.params, backend="serial")
-    bridge.backend = Streaming()
+    bridge.logic.backend = Streaming()
     bridge._idle_wait(0.1)
     assert bridge.states_dropped_waiting == len(reads) >= 1   # every one read was dropped
-    bridge.params, bridge.backend = sim_params, sim_backend
+    bridge.params, bridge.logic.backend = sim_params, sim_backend
     assert bridge.values(fresh=True)["states_dropped_waiting"] == len(reads)
