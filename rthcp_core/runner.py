@@ -19,7 +19,7 @@ from typing import Callable, Protocol
 import numpy as np
 
 from rthcp_core.action_buffer import ActionBuffer
-from rthcp_core.ros_logic import DecisionSchedule
+from rthcp_core.planner_logic import DecisionSchedule
 from rthcp_core.validation import require_finite
 
 #: plan_id of the hold plan that covers the first d ticks of an episode (robot at rest, 0 V)

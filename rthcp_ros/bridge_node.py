@@ -51,8 +51,9 @@ from std_srvs.srv import Trigger
 from rthcp_core.bag import EpisodeEvent, JointStateFrame
 from rthcp_core.bridge_logic import BridgeLogic
 from rthcp_core.config import ConfigError, SafetyConfig, SerialConfig
-from rthcp_core.ros_logic import JOINT_NAMES, BridgeParams, Rolling, TickJitter, \
-    joint_state_fields
+from rthcp_core.diagnostics import Rolling, TickJitter
+from rthcp_core.messages import JOINT_NAMES, joint_state_fields
+from rthcp_core.node_params import BridgeParams
 from rthcp_core.task import episode_seed
 from rthcp_ros import common
 

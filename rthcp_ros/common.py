@@ -1,6 +1,6 @@
 """What every rthcp node shares: QoS per topic, parameter declaration, diagnostics, main().
 
-Parameters: each node declares the fields of its ``rthcp_core.ros_logic.<Node>Params``
+Parameters: each node declares the fields of its ``rthcp_core.node_params.<Node>Params``
 dataclass and the RunConfig sections it uses as dotted names (``task.max_voltage_v``), with
 the dataclass field comments as descriptions. ``run_config`` names a RunConfig YAML shared
 by the nodes; its values become the defaults that ``--params-file`` / ``-p`` override. An
@@ -32,8 +32,9 @@ from rclpy.qos import DurabilityPolicy, HistoryPolicy, QoSProfile, ReliabilityPo
 
 from rthcp_core.bag import EpisodeEvent
 from rthcp_core.config import ConfigError, RunConfig, from_dict, load_config
-from rthcp_core.ros_logic import NodeParameter, diagnostic_values, joint_state_sample, merge, \
-    parameter_table, require_known, stamp_to_ns, unflatten
+from rthcp_core.diagnostics import diagnostic_values
+from rthcp_core.messages import joint_state_sample, stamp_to_ns
+from rthcp_core.node_params import NodeParameter, merge, parameter_table, require_known, unflatten
 from rthcp_core.topics import CHECKPOINT, COMMAND, DIAGNOSTICS, EPISODE, JOINT_STATES, PLAN
 from rthcp_core.validation import InvalidInput
 
@@ -96,7 +97,7 @@ def _declare(node: Node, rows: Sequence[NodeParameter]) -> dict[str, Any]:
 def declare_node_parameters(node: Node, params_cls: type, run_sections: Sequence[str] = (),
                             extra_sections: Mapping[str, type] | None = None
                             ) -> tuple[Any, RunConfig, dict[str, Any]]:
-    """Declare and read the node's parameters (``ros_logic.parameter_table``, the list
+    """Declare and read the node's parameters (``node_params.parameter_table``, the list
     ``--help`` prints); ConfigError names any bad one.
 
     ``run_sections`` are the RunConfig fields the node exposes as parameters (top-level

@@ -50,7 +50,7 @@ DOMAIN_RANGE = (100, 200)
 # ---------------------------------------------------------------------------- pure parts
 
 def parse_value(text: str) -> Any:
-    """A /diagnostics KeyValue string (rthcp_core.ros_logic.format_value) -> Python value."""
+    """A /diagnostics KeyValue string (rthcp_core.diagnostics.format_value) -> Python value."""
     if text == "true":
         return True
     if text == "false":

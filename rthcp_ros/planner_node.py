@@ -15,7 +15,7 @@ fallback is 0 V (ExecutorParams refuses any other), which the mirror predicts.
 
 Episodes: at a start record the mirror is cleared and the first decision is due at the
 episode's first state (0 V pending), as in the headless runner; a decision taken from the
-previous episode's states is not published (rthcp_core.ros_logic.PlannerLogic).
+previous episode's states is not published (rthcp_core.planner_logic.PlannerLogic).
 
 Weights: /rthcp/checkpoint announces a file; a loader thread reads it and stages the new
 networks; the worker swaps them in between two decisions, never during one. Exploration
@@ -43,8 +43,10 @@ from rthcp_core.config import ConfigError
 from rthcp_core.controllers import make_controller
 from rthcp_core.model import make_model
 from rthcp_core.planner import HybridPlanner
-from rthcp_core.ros_logic import DecisionJob, PlannerLogic, PlannerParams, Rolling, \
-    networks_from_payload, ns_to_stamp, plan_points
+from rthcp_core.diagnostics import Rolling
+from rthcp_core.messages import ns_to_stamp, plan_points
+from rthcp_core.node_params import PlannerParams
+from rthcp_core.planner_logic import DecisionJob, PlannerLogic, networks_from_payload
 from rthcp_core.td3 import TD3Agent
 from rthcp_core.validation import InvalidInput
 from rthcp_ros import common

@@ -24,7 +24,7 @@ from rclpy.qos import DurabilityPolicy, QoSProfile, ReliabilityPolicy
 
 from rthcp_core.bag import BagWriter, decode_episode_event, qos_profile_yaml
 from rthcp_core.config import ConfigError
-from rthcp_core.ros_logic import RecorderParams
+from rthcp_core.node_params import RecorderParams
 from rthcp_core.topics import EPISODE, MESSAGE_TYPES
 from rthcp_core.validation import InvalidInput
 from rthcp_ros import common

@@ -32,7 +32,7 @@ def test_descriptions_say_what_the_nodes_do():
     """--help shows these: the bridge raises every thread (common.set_realtime, as README's
     Priorities says), and a planner without a checkpoint plans with untrained networks
     at once rather than waiting for one."""
-    from rthcp_core.ros_logic import BridgeParams, PlannerParams, describe_fields
+    from rthcp_core.node_params import BridgeParams, PlannerParams, describe_fields
 
     assert "tick thread" not in describe_fields(BridgeParams)["realtime_priority"]
     assert "threads" in describe_fields(BridgeParams)["realtime_priority"]
@@ -43,7 +43,7 @@ def test_descriptions_say_what_the_nodes_do():
 def test_every_safety_parameter_has_its_own_description():
     # a comment continued over two fields' lines showed as two half-sentences in --help
     from rthcp_core.config import SafetyConfig
-    from rthcp_core.ros_logic import describe_fields
+    from rthcp_core.node_params import describe_fields
 
     described = describe_fields(SafetyConfig)
     assert described["rotor_velocity_limit_rad_s"].startswith("|theta_dot| beyond this trips")
@@ -54,7 +54,7 @@ def test_every_safety_parameter_has_its_own_description():
 
 @pytest.mark.parametrize("node", ["bridge", "executor", "planner", "recorder", "learner"])
 def test_help_lists_every_parameter_with_its_own_description(node, capsys):
-    """--help prints ros_logic.parameter_table, the list the node declares: each parameter
+    """--help prints node_params.parameter_table, the list the node declares: each parameter
     with its type, default and field comment, none with the generated "name (type)"."""
     import importlib
 
