@@ -13,7 +13,6 @@ from __future__ import annotations
 
 import fcntl
 import functools
-import json
 import logging
 import math
 import os
@@ -32,6 +31,7 @@ from mcap.stream_reader import StreamReader, breakup_chunk
 from mcap.writer import CompressionType, Writer
 
 from rthcp_core import topics
+from rthcp_core.messages import EpisodeEvent
 from rthcp_core.validation import InvalidInput
 
 ROS_DISTRO = "jazzy"
@@ -206,73 +206,6 @@ class JointStateFrame:
 
 
 # --------------------------------------------------------------------------- episode records
-
-EPISODE_EVENTS = ("start", "end")
-
-
-@dataclass(frozen=True)
-class EpisodeEvent:
-    """One episode boundary, published on /rthcp/episode as JSON in a std_msgs/String.
-
-    ``stamp_ns`` is the header.stamp of the JointState that begins ("start": the episode's first
-    state) or closes ("end": its last state) the episode, so the learner cuts transitions at exact
-    stamps and never stitches one across a reset. ``tick`` is the bridge's tick counter at that
-    state. ``terminated`` says the end was a termination (rotor limit, failure), not a time limit,
-    so the learner knows whether to bootstrap. ``truncated`` says the end came before either (the
-    bridge stopped, /furuta/reset): learned from, but its return is no whole episode's.
-    ``evaluation`` marks noise-free evaluation episodes.
-    """
-
-    event: str
-    episode: int
-    tick: int
-    stamp_ns: int
-    terminated: bool = False
-    evaluation: bool = False
-    truncated: bool = False
-
-    def __post_init__(self):
-        if self.event not in EPISODE_EVENTS:
-            raise InvalidInput(f"episode event must be one of {EPISODE_EVENTS}, "
-                               f"got event={self.event!r}")
-        for name in ("episode", "tick", "stamp_ns"):
-            value = getattr(self, name)
-            if isinstance(value, bool) or not isinstance(value, int) or value < 0:
-                raise InvalidInput(f"episode event {name} must be a non-negative integer, "
-                                   f"got {name}={value!r}")
-        for name in ("terminated", "evaluation", "truncated"):
-            if not isinstance(getattr(self, name), bool):
-                raise InvalidInput(f"episode event {name} must be a bool, "
-                                   f"got {name}={getattr(self, name)!r}")
-        if self.event == "start" and (self.terminated or self.truncated):
-            raise InvalidInput("a 'start' episode event cannot be terminated or truncated")
-        if self.terminated and self.truncated:
-            raise InvalidInput("an episode ends terminated or truncated, not both")
-
-    def to_json(self) -> str:
-        return json.dumps({"event": self.event, "episode": self.episode,
-                           "terminated": self.terminated, "tick": self.tick,
-                           "stamp_ns": self.stamp_ns, "evaluation": self.evaluation,
-                           "truncated": self.truncated},
-                          separators=(",", ":"))
-
-    @classmethod
-    def from_json(cls, text: str) -> "EpisodeEvent":
-        """Parse and validate; unknown keys are ignored so the convention can grow."""
-        try:
-            obj = json.loads(text)
-        except (TypeError, ValueError) as err:
-            raise InvalidInput(f"episode event is not JSON ({err}): {text!r:.200}") from None
-        if not isinstance(obj, dict):
-            raise InvalidInput(f"episode event must be a JSON object, got {text!r:.200}")
-        missing = [k for k in ("event", "episode", "tick", "stamp_ns") if k not in obj]
-        if missing:
-            raise InvalidInput(f"episode event lacks {missing}: {text!r:.200}")
-        return cls(event=obj["event"], episode=obj["episode"], tick=obj["tick"],
-                   stamp_ns=obj["stamp_ns"], terminated=obj.get("terminated", False),
-                   evaluation=obj.get("evaluation", False),
-                   truncated=obj.get("truncated", False))
-
 
 def encode_episode_event(event: EpisodeEvent) -> bytes:
     """CDR of the std_msgs/String carrying ``event``."""

@@ -49,8 +49,8 @@ import numpy as np
 
 from rthcp_core import task as task_fn
 from rthcp_core.backends import Backend, Sample
-from rthcp_core.bag import EpisodeEvent
 from rthcp_core.config import ConfigError, SafetyConfig, TaskConfig
+from rthcp_core.messages import EpisodeEvent
 from rthcp_core.safety import HomingRoutine, SafetyLayer
 
 PHASES = ("start", "episode", "reset", "homing", "idle")

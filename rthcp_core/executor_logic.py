@@ -123,7 +123,7 @@ class ExecutorLogic:
         self._early = waiting
 
     def on_episode(self, event: Any) -> bool:
-        """An ``rthcp_core.bag.EpisodeEvent``; False when it was a duplicate or older."""
+        """An ``rthcp_core.messages.EpisodeEvent``; False when it was a duplicate or older."""
         applied, start_tick = self.episodes.on_event(event)
         if start_tick is not None:      # a late record: the planner decides at the next tick
             self._begin_episode(self.tick + 1)

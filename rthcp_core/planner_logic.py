@@ -117,7 +117,7 @@ class PlannerLogic:
             return DecisionJob(tick, self.generation) if decide else None
 
     def on_episode(self, event: Any) -> bool:
-        """An ``rthcp_core.bag.EpisodeEvent``; False when it was a duplicate or older."""
+        """An ``rthcp_core.messages.EpisodeEvent``; False when it was a duplicate or older."""
         with self._lock:
             applied, start_tick = self.episodes.on_event(event)
             if start_tick is not None:        # its start state is past: decide at the next

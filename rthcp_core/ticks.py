@@ -85,7 +85,7 @@ class EpisodeStarts:
         self._newest: tuple[int, int] | None = None  # (stamp_ns, 0 start | 1 end) applied
 
     def on_event(self, event: Any) -> tuple[bool, int | None]:
-        """(applied, start tick) for an ``rthcp_core.bag.EpisodeEvent``; the start tick only
+        """(applied, start tick) for an ``rthcp_core.messages.EpisodeEvent``; the start tick only
         when a start takes effect now, at a state already counted (a late record)."""
         key = (int(event.stamp_ns), 0 if event.event == "start" else 1)
         if self._newest is not None and key <= self._newest:

@@ -15,7 +15,7 @@ DIAGNOSTICS = "/diagnostics"
 JOINT_STATE_TYPE = "sensor_msgs/msg/JointState"
 COMMAND_TYPE = "std_msgs/msg/Float64MultiArray"
 PLAN_TYPE = "trajectory_msgs/msg/JointTrajectory"
-EPISODE_TYPE = "std_msgs/msg/String"          # an rthcp_core.bag.EpisodeEvent as JSON
+EPISODE_TYPE = "std_msgs/msg/String"          # an rthcp_core.messages.EpisodeEvent as JSON
 CHECKPOINT_TYPE = "std_msgs/msg/String"       # JSON {path, version, step}
 DIAGNOSTICS_TYPE = "diagnostic_msgs/msg/DiagnosticArray"
 

@@ -125,7 +125,8 @@ class TransitionBuilder:
         return kept
 
     def add_event(self, event: Any) -> None:
-        """An ``rthcp_core.bag.EpisodeEvent`` (duplicates, e.g. latched re-deliveries, ignored)."""
+        """An ``rthcp_core.messages.EpisodeEvent``; duplicates (latched re-deliveries) are
+        ignored."""
         key = (event.episode, event.stamp_ns)
         if event.event != "start":
             self._ends.setdefault(key, event)

@@ -48,11 +48,11 @@ from sensor_msgs.msg import JointState
 from std_msgs.msg import Float64MultiArray, String
 from std_srvs.srv import Trigger
 
-from rthcp_core.bag import EpisodeEvent, JointStateFrame
+from rthcp_core.bag import JointStateFrame
 from rthcp_core.bridge_logic import BridgeLogic
 from rthcp_core.config import ConfigError, SafetyConfig, SerialConfig
 from rthcp_core.diagnostics import Rolling, TickJitter
-from rthcp_core.messages import JOINT_NAMES, joint_state_fields
+from rthcp_core.messages import JOINT_NAMES, EpisodeEvent, joint_state_fields
 from rthcp_core.node_params import BridgeParams
 from rthcp_core.task import episode_seed
 from rthcp_ros import common

@@ -30,10 +30,9 @@ from rclpy.node import Node
 from rclpy.signals import SignalHandlerOptions
 from rclpy.qos import DurabilityPolicy, HistoryPolicy, QoSProfile, ReliabilityPolicy
 
-from rthcp_core.bag import EpisodeEvent
 from rthcp_core.config import ConfigError, RunConfig, from_dict, load_config
 from rthcp_core.diagnostics import diagnostic_values
-from rthcp_core.messages import joint_state_sample, stamp_to_ns
+from rthcp_core.messages import EpisodeEvent, joint_state_sample, stamp_to_ns
 from rthcp_core.node_params import NodeParameter, merge, parameter_table, require_known, unflatten
 from rthcp_core.topics import CHECKPOINT, COMMAND, DIAGNOSTICS, EPISODE, JOINT_STATES, PLAN
 from rthcp_core.validation import InvalidInput

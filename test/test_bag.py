@@ -16,11 +16,12 @@ from rosbags.interfaces import MessageDefinitionFormat
 from rosbags.rosbag2 import Reader
 
 from rthcp_core import bag
-from rthcp_core.bag import (EPISODE_TOPIC, BagError, BagWriter, EpisodeEvent, JointStateFrame,
+from rthcp_core.bag import (EPISODE_TOPIC, BagError, BagWriter, JointStateFrame,
                             decode, decode_episode_event, decode_joint_state, encode,
                             encode_episode_event, encode_joint_state, list_closed_splits,
                             list_splits, message, qos_profile_yaml, read_messages,
                             read_split_safely)
+from rthcp_core.messages import EpisodeEvent
 from rthcp_core.validation import InvalidInput
 
 JS = "/furuta/joint_states"
@@ -305,23 +306,6 @@ def test_joint_state_and_episode_event_round_trip():
     assert EpisodeEvent.from_json('{"event":"start","episode":1,"tick":2,"stamp_ns":3,'
                                   '"future_key":1}') == EpisodeEvent("start", 1, 2, 3)
     assert decode("std_msgs/msg/String", encode_episode_event(event)).data == event.to_json()
-
-
-@pytest.mark.parametrize("text, match", [
-    ('{"event":"pause","episode":0,"tick":0,"stamp_ns":0}', "event='pause'"),
-    ('{"event":"end","episode":-1,"tick":0,"stamp_ns":0}', "episode=-1"),
-    ('{"event":"end","episode":0,"tick":0.5,"stamp_ns":0}', "tick=0.5"),
-    ('{"event":"end","episode":0,"tick":0,"stamp_ns":0,"terminated":"yes"}', "terminated='yes'"),
-    ('{"event":"start","episode":0,"tick":0,"stamp_ns":0,"terminated":true}', "start"),
-    ('{"event":"end","episode":0}', "lacks"),
-    ('{"event":"end","episode":0,"tick":0,"stamp_ns":0,"terminated":true,"truncated":true}',
-     "not both"),
-    ('{"event":"end","episode":0,"tick":0,"stamp_ns":0,"truncated":1}', "truncated=1"),
-    ("not json", "not JSON"),
-])
-def test_bad_episode_events_are_refused(text, match):
-    with pytest.raises(InvalidInput, match=match):
-        EpisodeEvent.from_json(text)
 
 
 def test_bad_writer_input_is_refused(tmp_path):

@@ -4,9 +4,8 @@ from __future__ import annotations
 
 import pytest
 
-from rthcp_core.bag import EpisodeEvent
 from rthcp_core.executor_logic import ExecutorLogic
-from rthcp_core.messages import plan_points
+from rthcp_core.messages import EpisodeEvent, plan_points
 from rthcp_core.planner_logic import PlannerLogic
 from rthcp_core.validation import InvalidInput
 

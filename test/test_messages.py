@@ -6,8 +6,8 @@ import math
 import numpy as np
 import pytest
 
-from rthcp_core.messages import (check_plan, joint_state_fields, joint_state_sample, ns_to_stamp,
-                                 plan_points, stamp_to_ns)
+from rthcp_core.messages import (EpisodeEvent, check_plan, joint_state_fields,
+                                 joint_state_sample, ns_to_stamp, plan_points, stamp_to_ns)
 from rthcp_core.validation import InvalidInput
 
 DT = 0.02
@@ -105,3 +105,20 @@ def test_joint_state_values_no_pendulum_can_have_are_refused_naming_them(positio
     fast = joint_state_sample(T0, ["rotor", "pendulum"], [1.5, 600.0], [29.0, -49.0],
                               [4.0, 0.0])        # a wound-up pendulum at the trip limits
     assert fast.state[1] == 600.0
+
+
+@pytest.mark.parametrize("text, match", [
+    ('{"event":"pause","episode":0,"tick":0,"stamp_ns":0}', "event='pause'"),
+    ('{"event":"end","episode":-1,"tick":0,"stamp_ns":0}', "episode=-1"),
+    ('{"event":"end","episode":0,"tick":0.5,"stamp_ns":0}', "tick=0.5"),
+    ('{"event":"end","episode":0,"tick":0,"stamp_ns":0,"terminated":"yes"}', "terminated='yes'"),
+    ('{"event":"start","episode":0,"tick":0,"stamp_ns":0,"terminated":true}', "start"),
+    ('{"event":"end","episode":0}', "lacks"),
+    ('{"event":"end","episode":0,"tick":0,"stamp_ns":0,"terminated":true,"truncated":true}',
+     "not both"),
+    ('{"event":"end","episode":0,"tick":0,"stamp_ns":0,"truncated":1}', "truncated=1"),
+    ("not json", "not JSON"),
+])
+def test_bad_episode_events_are_refused(text, match):
+    with pytest.raises(InvalidInput, match=match):
+        EpisodeEvent.from_json(text)

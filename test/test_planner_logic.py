@@ -4,8 +4,8 @@ from __future__ import annotations
 import pytest
 import torch
 
-from rthcp_core.bag import EpisodeEvent
 from rthcp_core.config import ConfigError, RunConfig, from_dict
+from rthcp_core.messages import EpisodeEvent
 from rthcp_core.planner_logic import DecisionSchedule, PlannerLogic, networks_from_payload
 from rthcp_core.validation import InvalidInput
 

@@ -5,9 +5,8 @@ import numpy as np
 import pytest
 
 from rthcp_core import task as task_fn
-from rthcp_core.bag import EpisodeEvent
 from rthcp_core.config import TaskConfig
-from rthcp_core.messages import JointSample
+from rthcp_core.messages import EpisodeEvent, JointSample
 from rthcp_core.transitions import TransitionBuilder
 
 DT_NS = 20_000_000
