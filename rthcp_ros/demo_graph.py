@@ -214,6 +214,8 @@ def summarize(final: Mapping[str, Mapping[str, Any]], rows: list[dict[str, Any]]
             "td3_updates": get("learner", "td3_updates"),
             "model_fits": get("learner", "model_fits"),
             "checkpoint_version": get("learner", "checkpoint_version"),
+            "splits_behind": get("learner", "splits_behind"),
+            "splits_behind_max": get("learner", "splits_behind_max"),
         },
         "recorder": {"written": get("recorder", "written"),
                      "dropped": get("recorder", "dropped"),
@@ -237,7 +239,8 @@ def summary_text(summary: Mapping[str, Any]) -> str:
         f"{_fmt(summary['jitter_ms_p99'], '.2f')} ms",
         f"learner: {_fmt(lr['real_transitions'])} transitions, {_fmt(lr['td3_updates'])} "
         f"TD3 updates, {_fmt(lr['model_fits'])} model fits, checkpoint version "
-        f"{_fmt(lr['checkpoint_version'])}; recorder wrote "
+        f"{_fmt(lr['checkpoint_version'])}, {_fmt(lr['splits_behind'])} splits not yet "
+        f"learned at the stop (at most {_fmt(lr['splits_behind_max'])}); recorder wrote "
         f"{_fmt(summary['recorder']['written'])} messages, dropped "
         f"{_fmt(summary['recorder']['dropped'])}"])
 

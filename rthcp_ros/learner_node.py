@@ -71,6 +71,10 @@ class LearnerNode(Node):
         self.learned: set[str] = set()       # splits whose data the networks have seen
         self.replay_only: set[str] = set()   # from the checkpoint: refill, do not update
         self.splits_skipped = 0
+        # closed splits found and not yet learned from: above 1 for long, the learner is
+        # slower than the recording (a small machine) and learns from older data
+        self.splits_behind = 0
+        self.splits_behind_max = 0
         # bags skipped or partly read: counted (bags_with_problems), each named once
         self.scanner = BagScanner(self.bag_root, p.stale_split_s, self.get_logger().warning)
         self.splits_recovered = 0            # crash-left splits read as far as they go
@@ -136,9 +140,12 @@ class LearnerNode(Node):
 
     def _poll_once(self) -> bool:
         splits = self.scanner.new_splits(self.processed)
-        for split, stale in splits:
+        for index, (split, stale) in enumerate(splits):
             if self._stop.is_set():
                 return True
+            # the backlog: found and not learned from yet, this one included
+            self.splits_behind = len(splits) - index
+            self.splits_behind_max = max(self.splits_behind_max, self.splits_behind)
             key = str(split.resolve())
             self.processed.add(key)             # never read again, whatever it held
             # a crash-left split ends early by nature: keep its complete chunks
@@ -167,6 +174,7 @@ class LearnerNode(Node):
                     + (f" [{warning}]" if warning else ""))
             for episode in episodes:
                 self._learn_episode(episode, update=not replaying)
+        self.splits_behind = 0
         return bool(splits)
 
     def _ingest(self, messages) -> int:
@@ -260,6 +268,7 @@ class LearnerNode(Node):
                 "model_loss": s.last_model_loss, "update_s": s.update_seconds,
                 "version": s.version, "checkpoint_version": self.announced_version,
                 "episodes": self.episodes, "splits_read": len(self.processed),
+                "splits_behind": self.splits_behind, "splits_behind_max": self.splits_behind_max,
                 "splits_skipped": self.splits_skipped, "states_refused": self.states_refused,
                 "states_off_grid": self.builder.off_grid_samples,
                 "states_lone": self.builder.lone_samples,

@@ -81,7 +81,7 @@ def test_summary_prefers_node_summaries_and_counts_only_this_runs_episodes(tmp_p
     assert [r["return"] for r in rows] == [10.0, 250.0, 30.5, 80.0]
     live = LiveState()
     live.on_status(*_status("executor", gaps=2, max_consecutive_gaps=1))
-    live.on_status(*_status("learner", td3_updates=77))
+    live.on_status(*_status("learner", td3_updates=77, splits_behind=3, splits_behind_max=5))
     final = {"bridge": {"ticks": 1300, "episodes_done": 2, "jitter_ms_p99": 0.2},
              "executor": {"gaps": 5, "max_consecutive_gaps": 2},
              "planner": {"d": 4, "t_i_ms_p99": 50.0, "t_i_ms_p50": 30.0}}
@@ -93,7 +93,9 @@ def test_summary_prefers_node_summaries_and_counts_only_this_runs_episodes(tmp_p
     assert lr["eval_return_best"] == 80.0 and lr["eval_return_best_total"] == 250.0
     assert lr["train_return_last"] == 30.5
     assert lr["td3_updates"] == 77                     # no SUMMARY: last diagnostics
+    assert lr["splits_behind"] == 3 and lr["splits_behind_max"] == 5
     text = summary_text(summary)
+    assert "3 splits not yet learned at the stop (at most 5)" in text
     assert "ticks 1300, episodes 2" in text and "gaps 5" in text and "T_i p50/p99 30.0/50.0" in text
     assert summary_from_log("x\nSUMMARY {\"a\": 1}\nSUMMARY {\"a\": 2}\n") == {"a": 2}
     assert summary_from_log("no summary") is None

@@ -135,6 +135,8 @@ def test_learner_skips_a_damaged_split_recovers_a_crash_left_one_and_resumes(gra
                           and probe.diag("learner", "td3_updates", 0) > 0, 60, graph)
     summary = graph.stop("learner2")
     assert summary["version"] > resumed_version and summary["splits_skipped"] == 1, summary
+    # run_c's split came alone, after the backlog of the start was learned: nothing waits
+    assert summary["splits_behind"] == 0 and summary["splits_behind_max"] >= 2, summary
     assert summary["splits_recovered"] == 1 and summary["messages_recovered"] == len(kept)
     planner = graph.stop("planner")
     assert planner["swaps"] >= 1 and planner["swap_failures"] == 0, planner
