@@ -22,8 +22,8 @@ from typing import Any, Callable, Protocol, runtime_checkable
 import numpy as np
 
 from rthcp_core import protocol as proto
-from rthcp_core.config import RunConfig, SerialConfig
-from rthcp_core.sensing import Encoder, VelocityFilter
+from rthcp_core.config import FurutaParams, RunConfig, SerialConfig
+from rthcp_core.sensing import Encoder, rate_estimator
 from rthcp_core.validation import InvalidInput, require_finite
 
 HOST_NAME = "rthcp-host"
@@ -38,7 +38,7 @@ class Sample:
     host_time_s: float             # time.monotonic() when the host received it
     stamp_s: float                 # device time mapped onto time.monotonic() (DeviceClock)
     angles_rad: np.ndarray         # (theta, alpha), unwrapped
-    velocities_rad_s: np.ndarray   # (theta_dot, alpha_dot), the robot's velocity filter
+    velocities_rad_s: np.ndarray   # (theta_dot, alpha_dot): task.velocity_estimate's rates
     applied_voltage_v: float       # what the device applied after this measurement
     flags: int = 0                 # protocol.StatusFlag bits (0 for the simulator)
 
@@ -225,7 +225,10 @@ class SerialBackend:
     """
 
     def __init__(self, config: SerialConfig | None = None, max_voltage_v: float = 4.0,
-                 serial_factory: Callable[..., Any] | None = None):
+                 serial_factory: Callable[..., Any] | None = None,
+                 velocity_estimate: str = "filter", params: FurutaParams | None = None):
+        """``velocity_estimate`` and ``params``: the run's ``task.velocity_estimate`` and
+        physics, so the rates are formed as in the twin the policy may have learned on."""
         self.config = config if config is not None else SerialConfig()
         if not (isinstance(max_voltage_v, (int, float)) and 0 < max_voltage_v <= 32.767):
             raise InvalidInput(f"max_voltage_v = {max_voltage_v!r}: must be in (0, 32.767] V")
@@ -238,7 +241,8 @@ class SerialBackend:
                           Encoder(c.counts_per_rev, c.pendulum_sign))
         # counts -> rad for both joints at once: the same products as Encoder.to_radians
         self._rad_per_count = np.array([e.sign * e.rad_per_count for e in self._encoders])
-        self._filter = VelocityFilter(c.period_s, c.velocity_cutoff_rad_s)
+        self._rates = rate_estimator(velocity_estimate, c.period_s, c.velocity_cutoff_rad_s,
+                                     params if params is not None else FurutaParams())
         self._clock = DeviceClock(c.clock_drift_ppm)
         self._parser = proto.StreamParser()
         self._port = None
@@ -250,6 +254,7 @@ class SerialBackend:
         self._restart_error = ""              # the device restarted: no more streaming
         self._last_seq: int | None = None     # kept across outages for missed_ticks
         self._last_device_us = 0
+        self._last_applied_v = 0.0            # held since the last State (its report)
         self._last_stamp_s = 0.0
         self._last_rx = 0.0
         self._state_due_s: float | None = None   # when the next State should arrive
@@ -730,20 +735,24 @@ class SerialBackend:
             self._clock.reset()                   # a new device clock
         if first or self._fresh:
             self._fresh = False
-            self._filter.reset(angles)
+            self._rates.reset(angles)
             velocities = np.zeros(2)
         else:
             elapsed_s = (state.device_time_us - self._last_device_us) * 1e-6
-            velocities = self._filter.update(angles, elapsed_s if lost else None)
+            # a State reports the voltage from its measurement on: the last one's was held
+            velocities = self._rates.update(angles, elapsed_s if lost else None,
+                                            voltage_v=self._last_applied_v)
+        applied_v = proto.mv_to_volts(state.applied_voltage_mv)
         self._last_seq = state.seq
         self._last_device_us = state.device_time_us
+        self._last_applied_v = applied_v
         if state.flags & proto.StatusFlag.WATCHDOG:
             counters["watchdog_states"] += 1
         stamp_s = self._last_stamp_s = self._clock.map(device_s, rx_s)
         # the least-delayed arrival one device period on (the clock tracks the fastest path)
         self._state_due_s = stamp_s + self.config.period_s
         self._queue.append(Sample(state.seq, device_s, rx_s, stamp_s, angles, velocities,
-                                  proto.mv_to_volts(state.applied_voltage_mv), state.flags))
+                                  applied_v, state.flags))
 
 
 def _fault_name(code: int) -> str:

@@ -96,6 +96,9 @@ class TaskConfig:
     reset_noise: float = 0.1         # initial state components uniform in +-reset_noise
     rotor_limit_cos: float = -0.4    # terminate when cos(theta) < this (about +-113.6 deg)
     success_return: float = 300.0    # the paper's threshold reward
+    velocity_estimate: str = "filter"  # rates in the state: "filter" (the robot's filter,
+    #                                    the paper's) or "midpoint" (the finite difference
+    #                                    advanced half a tick with the prior: less lag)
 
     def __post_init__(self) -> None:
         _positive(self, "period_s", "episode_steps", "max_voltage_v")
@@ -104,6 +107,8 @@ class TaskConfig:
                  self.rotor_limit_cos, "must lie in (-1, 1)")
         _require(math.isfinite(self.success_return), "TaskConfig.success_return",
                  self.success_return, "must be a finite return (the paper's: 300)")
+        _require(self.velocity_estimate in ("filter", "midpoint"), "TaskConfig.velocity_estimate",
+                 self.velocity_estimate, "must be 'filter' or 'midpoint'")
 
 
 @dataclass

@@ -63,6 +63,7 @@ _RESUMED_STATS = ("td3_updates", "model_fits", "failed_model_fits", "imagination
 #: length, reset noise, the success threshold, learning rates and the schedule are not:
 #: the weights mean the same under those.
 WEIGHTS_DEPEND_ON = ("algorithm", "task.period_s", "task.max_voltage_v", "task.rotor_limit_cos",
+                     "task.velocity_estimate",
                      "physics", "model.kind", "model.hidden_units", "model.hidden_layers",
                      "model.prior_substeps", "td3.hidden_sizes", "td3.gamma")
 

@@ -58,8 +58,11 @@ class VelocityFilter:
         self._velocity = np.zeros(self.size) if velocities is None \
             else np.array(velocities, dtype=float)
 
-    def update(self, angles, elapsed_s: float | None = None) -> np.ndarray:
-        """``elapsed_s``: measured time since the last update, when a tick was lost."""
+    def update(self, angles, elapsed_s: float | None = None,
+               voltage_v: float | None = None) -> np.ndarray:
+        """``elapsed_s``: measured time since the last update, when a tick was lost.
+        ``voltage_v`` is not used: the filter sees angles only (MidpointVelocityEstimator
+        takes the same arguments and uses it)."""
         angles = np.asarray(angles, dtype=float)
         dt = self.period_s if elapsed_s is None else elapsed_s
         if dt <= 0:
@@ -70,3 +73,68 @@ class VelocityFilter:
         self._velocity = smoothing * self._velocity + (1.0 - smoothing) * raw
         self._last = angles.copy()
         return self._velocity.copy()
+
+
+class MidpointVelocityEstimator:
+    """Rates at the newest encoder angles from the last two, advanced with the prior.
+
+    A finite difference of two angles (or any filter of one) is the mean rate over the
+    tick: the rate half a tick ago. Balancing at d >= 2 is lost on that lag (BENCHMARKS.md,
+    "what loses d = 2"). This estimator takes the finite difference as the rate at the
+    tick's midpoint and adds half a tick of the analytic prior's acceleration there, under
+    the voltage commanded over the tick. Its rates lag the angles by no more than the
+    prior's error over half a tick: on the twin their mean error is about a fifth of the
+    default filter's (``test_sensing``). Same interface as VelocityFilter, plus the voltage.
+    """
+
+    def __init__(self, params, period_s: float, size: int = 2):
+        from rthcp_core import physics   # it imports torch: only for those who use it
+
+        if period_s <= 0:
+            raise ValueError(f"period_s = {period_s!r}: must be > 0")
+        if size != 2:
+            raise ValueError(f"size = {size!r}: the prior's rates are the two joints'")
+        self.period_s = period_s
+        self.size = size
+        self._physics = physics
+        self._coefficients = physics.coefficients(params)
+        self.reset(np.zeros(size))
+
+    def reset(self, angles, velocities=None) -> None:
+        self._last = np.array(angles, dtype=float)
+        self._velocity = np.zeros(self.size) if velocities is None \
+            else np.array(velocities, dtype=float)
+
+    def update(self, angles, elapsed_s: float | None = None,
+               voltage_v: float | None = None) -> np.ndarray:
+        """``voltage_v``: the command held since the last angles (required); ``elapsed_s``:
+        the measured time since them, when a tick was lost."""
+        if voltage_v is None:
+            raise ValueError("MidpointVelocityEstimator.update needs the voltage held over "
+                             "the tick (voltage_v)")
+        angles = np.asarray(angles, dtype=float)
+        dt = self.period_s if elapsed_s is None else elapsed_s
+        if dt <= 0:
+            raise ValueError(f"elapsed_s = {elapsed_s!r}: must be > 0")
+        mean_rate = (angles - self._last) / dt
+        mid_alpha = 0.5 * (angles[1] + self._last[1])
+        c, physics = self._coefficients, self._physics
+        theta_ddot, alpha_ddot = physics.accelerations(
+            mid_alpha, mean_rate[0], mean_rate[1],
+            physics.motor_torque(float(voltage_v), mean_rate[0], c), 0.0, c)
+        self._velocity = mean_rate + 0.5 * dt * np.array([theta_ddot, alpha_ddot])
+        self._last = angles.copy()
+        return self._velocity.copy()
+
+
+VELOCITY_ESTIMATES = ("filter", "midpoint")
+
+
+def rate_estimator(kind: str, period_s: float, cutoff_rad_s: float, params):
+    """The velocity estimator ``TaskConfig.velocity_estimate`` names: the twin and the serial
+    backend build theirs here, so the headless runs and the robot see the same kind of rates."""
+    if kind == "filter":
+        return VelocityFilter(period_s, cutoff_rad_s)
+    if kind == "midpoint":
+        return MidpointVelocityEstimator(params, period_s)
+    raise ValueError(f"velocity_estimate = {kind!r}: must be one of {VELOCITY_ESTIMATES}")

@@ -15,7 +15,9 @@ the prior leaves out, each a named term of ``TwinConfig`` that is off when set t
 
 integrated with RK4 (``physics.rk4_step``, as the prior) at ``period_s / substeps``, the
 voltage held within each substep. The agent observes what the robot would: encoder-quantised,
-noisy angles and velocities from the robot's velocity filter. With ``TwinConfig.ideal()``
+noisy angles and velocities from the robot's velocity filter (or, with
+``task.velocity_estimate: midpoint``, the host's estimate from those angles, as the serial
+backend forms it: ``sensing.MidpointVelocityEstimator``). With ``TwinConfig.ideal()``
 every term is off and the observation is the exact state, so the twin then reproduces
 ``physics.prior_step`` at equal substeps (the tests hold it to that).
 """
@@ -29,7 +31,7 @@ import numpy as np
 from rthcp_core import task as task_fn
 from rthcp_core.config import FurutaParams, RunConfig, TaskConfig, TwinConfig
 from rthcp_core.physics import accelerations, coefficients, motor_torque, rk4_step
-from rthcp_core.sensing import Encoder, VelocityFilter
+from rthcp_core.sensing import Encoder, rate_estimator
 from rthcp_core.validation import InvalidInput, require_finite
 
 #: velocity scale (rad/s) of the smooth Coulomb sign tanh(v / eps). Smaller is closer to a
@@ -63,10 +65,13 @@ class FurutaTwinEnv(gymnasium.Env):
         # Noise is specified in counts; with exact angles a count means 2 pi / 2048 rad.
         self._noise_rad = (self.twin.angle_noise_counts * 2.0 * math.pi
                            / (self.twin.encoder_counts or 2048))
-        self._exact_velocities = (self.twin.velocity_cutoff_rad_s == 0
+        self._exact_velocities = (self.task.velocity_estimate == "filter"
+                                  and self.twin.velocity_cutoff_rad_s == 0
                                   and self.twin.encoder_counts == 0
                                   and self.twin.angle_noise_counts == 0)
-        self._filter = VelocityFilter(self.task.period_s, self.twin.velocity_cutoff_rad_s)
+        # the robot's filter, or the host's estimator that replaces it (from the prior)
+        self._rates = rate_estimator(self.task.velocity_estimate, self.task.period_s,
+                                     self.twin.velocity_cutoff_rad_s, self.params)
 
         self.observation_space = gymnasium.spaces.Box(-np.inf, np.inf, shape=(4,),
                                                       dtype=np.float64)
@@ -96,7 +101,7 @@ class FurutaTwinEnv(gymnasium.Env):
         self.tick = 0
         angles = self._measure_angles()
         # Prime the filter as if it had been running: it reports the true rates at reset.
-        self._filter.reset(angles, self._state[2:])
+        self._rates.reset(angles, self._state[2:])
         self._obs = self._observe(angles, first=True)
         return self._obs.copy(), {"true_state": self.true_state}
 
@@ -106,10 +111,11 @@ class FurutaTwinEnv(gymnasium.Env):
         if a.shape != (1,):
             raise InvalidInput(f"action = {action!r}: must hold exactly one value")
         a = min(max(float(a[0]), -1.0), 1.0)
-        self._integrate(self.task.max_voltage_v * a)
+        command_v = self.task.max_voltage_v * a
+        self._integrate(command_v)
         self.tick += 1
 
-        self._obs = self._observe(self._measure_angles())
+        self._obs = self._observe(self._measure_angles(), command_v)
         obs = self._obs.copy()
         reward = float(task_fn.reward(obs, a))
         terminated = bool(task_fn.terminated(obs, self.task))
@@ -165,11 +171,14 @@ class FurutaTwinEnv(gymnasium.Env):
             angles = self._encoder.quantise(angles)
         return angles
 
-    def _observe(self, angles: np.ndarray, first: bool = False) -> np.ndarray:
+    def _observe(self, angles: np.ndarray, command_v: float = 0.0,
+                 first: bool = False) -> np.ndarray:
+        """``command_v``: the voltage commanded over the last tick, which is what a host
+        knows (the midpoint estimator uses it; the lag and the parameter errors it cannot)."""
         if self._exact_velocities or first:   # at reset: the primed filter's output
             velocities = self._state[2:]
         else:
-            velocities = self._filter.update(angles)
+            velocities = self._rates.update(angles, voltage_v=command_v)
         return np.array([angles[0], angles[1], velocities[0], velocities[1]])
 
 

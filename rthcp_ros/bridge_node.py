@@ -84,7 +84,9 @@ class BridgeNode(Node):
                 # the device ticks at serial.period_s; everything downstream counts task ticks
                 raise ConfigError(f"serial.period_s = {extras['serial'].period_s!r}: must equal "
                                   f"task.period_s ({self.period_s}), the control period")
-            backend = SerialBackend(extras["serial"], self.safety_config.max_voltage_v)
+            backend = SerialBackend(extras["serial"], self.safety_config.max_voltage_v,
+                                    velocity_estimate=self.task.velocity_estimate,
+                                    params=self.run.physics)
         # refuses inconsistent limits (ConfigError) before the device is opened
         self.logic = BridgeLogic(backend, self.task, self.safety_config, simulated=sim,
                                  run_seed=self.run.seed, auto_reset=self.params.auto_reset,

@@ -490,3 +490,34 @@ def test_one_lost_port_reported_by_both_threads_backs_off_once():
         assert backend.diagnostics()["outages"] == 1
         backend._outage(OSError(2, "no such port"), first_attempt)     # the retry failed
         assert backend._next_attempt == pytest.approx(first_attempt + 1.0)
+
+
+def test_serial_midpoint_rates_are_the_twins_for_the_same_counts_and_voltages():
+    # task.velocity_estimate: midpoint on the robot path forms the rates exactly as the
+    # twin a policy learned on: from the counts, with the voltage held since the last State
+    # (a State reports the voltage applied from its own measurement on)
+    from rthcp_core.config import RunConfig
+    from rthcp_core.twin import make_env
+    config = RunConfig()
+    config.task.velocity_estimate = "midpoint"
+    env = make_env(config)
+    obs, _ = env.reset(seed=3)
+    rng = np.random.default_rng(3)
+    volts_mv = [int(v) for v in rng.integers(-4000, 4001, size=40)]
+    counts_per_rad = 2048 / (2 * math.pi)
+    twin_rates, states = [], []
+    for k, mv in enumerate(volts_mv):
+        counts = np.rint(obs[:2] * counts_per_rad).astype(int)
+        states.append(proto.State(k, 20_000 * k, int(counts[0]), int(counts[1]), mv,
+                                  proto.StatusFlag.CONFIGURED))
+        obs, *_ = env.step([mv / 4000])
+        twin_rates.append(obs[2:])
+    port = ScriptedPort(states)
+    backend = SerialBackend(SerialConfig(port="scripted"), serial_factory=lambda **_: port,
+                            velocity_estimate="midpoint", params=config.physics)
+    with backend:
+        samples = _read_n(backend, len(states))
+    # State k + 1 holds the angles after the twin's step k: the same rates
+    for k in range(len(states) - 1):
+        np.testing.assert_allclose(samples[k + 1].velocities_rad_s, twin_rates[k], atol=1e-9)
+    assert samples[1].applied_voltage_v == pytest.approx(volts_mv[1] / 1000)

@@ -30,6 +30,7 @@ CONFIG_DIR = Path(__file__).resolve().parents[1] / "config"
     # "steps to threshold" would silently never be reached
     ({"task": {"success_return": float("nan")}}, "TaskConfig.success_return = nan"),
     ({"task": {"success_return": float("-inf")}}, "TaskConfig.success_return = -inf"),
+    ({"task": {"velocity_estimate": "kalman"}}, "TaskConfig.velocity_estimate = 'kalman'"),
     # the planner's bootstrap must complete the sum the critics were trained on
     ({"td3": {"gamma": 0.5}}, "PlannerConfig.gamma = 0.99: must equal td3.gamma (0.5)"),
 ])
