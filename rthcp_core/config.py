@@ -86,6 +86,10 @@ class FurutaParams:
         return dataclasses.replace(self, **{k: getattr(self, k) * v for k, v in factors.items()})
 
 
+#: how the state's rates are formed from the encoder angles (sensing.rate_estimator)
+VELOCITY_ESTIMATES = ("filter", "midpoint")
+
+
 @dataclass
 class TaskConfig:
     """The swing-up task shared by the twin, the planner and the learner."""
@@ -107,8 +111,8 @@ class TaskConfig:
                  self.rotor_limit_cos, "must lie in (-1, 1)")
         _require(math.isfinite(self.success_return), "TaskConfig.success_return",
                  self.success_return, "must be a finite return (the paper's: 300)")
-        _require(self.velocity_estimate in ("filter", "midpoint"), "TaskConfig.velocity_estimate",
-                 self.velocity_estimate, "must be 'filter' or 'midpoint'")
+        _require(self.velocity_estimate in VELOCITY_ESTIMATES, "TaskConfig.velocity_estimate",
+                 self.velocity_estimate, f"must be one of {VELOCITY_ESTIMATES}")
 
 
 @dataclass

@@ -10,6 +10,8 @@ import math
 
 import numpy as np
 
+from rthcp_core.config import VELOCITY_ESTIMATES
+
 
 class Encoder:
     """Counts <-> radians for an encoder with ``counts_per_rev`` counts and a sign."""
@@ -82,9 +84,10 @@ class MidpointVelocityEstimator:
     tick: the rate half a tick ago. Balancing at d >= 2 is lost on that lag (BENCHMARKS.md,
     "what loses d = 2"). This estimator takes the finite difference as the rate at the
     tick's midpoint and adds half a tick of the analytic prior's acceleration there, under
-    the voltage commanded over the tick. Its rates lag the angles by no more than the
-    prior's error over half a tick: on the twin their mean error is about a fifth of the
-    default filter's (``test_sensing``). Same interface as VelocityFilter, plus the voltage.
+    the voltage commanded over the tick. What is left is the prior's error over half a
+    tick and the encoders' quantisation: on the twin the mean rate error is about a third
+    of the default filter's (``test_sensing``). Same interface as VelocityFilter; the
+    voltage is required.
     """
 
     def __init__(self, params, period_s: float, size: int = 2):
@@ -101,9 +104,8 @@ class MidpointVelocityEstimator:
         self.reset(np.zeros(size))
 
     def reset(self, angles, velocities=None) -> None:
+        """``velocities`` is not needed: each estimate comes from the last two angles."""
         self._last = np.array(angles, dtype=float)
-        self._velocity = np.zeros(self.size) if velocities is None \
-            else np.array(velocities, dtype=float)
 
     def update(self, angles, elapsed_s: float | None = None,
                voltage_v: float | None = None) -> np.ndarray:
@@ -122,12 +124,8 @@ class MidpointVelocityEstimator:
         theta_ddot, alpha_ddot = physics.accelerations(
             mid_alpha, mean_rate[0], mean_rate[1],
             physics.motor_torque(float(voltage_v), mean_rate[0], c), 0.0, c)
-        self._velocity = mean_rate + 0.5 * dt * np.array([theta_ddot, alpha_ddot])
         self._last = angles.copy()
-        return self._velocity.copy()
-
-
-VELOCITY_ESTIMATES = ("filter", "midpoint")
+        return mean_rate + 0.5 * dt * np.array([theta_ddot, alpha_ddot])
 
 
 def rate_estimator(kind: str, period_s: float, cutoff_rad_s: float, params):
