@@ -360,8 +360,10 @@ def start_node(node: str, params: list[str], log_dir: Path, env: Mapping[str, st
     return NodeProcess(node, popen, log_path)
 
 
-def node_params(output: Path, bag_name: str, planner_checkpoint: Path | None) -> dict[str, list[str]]:
-    """Per-node ``-p`` overrides: every path under ``output``."""
+def node_params(output: Path, bag_name: str, planner_checkpoint: Path | None,
+                run_config: Path | None = None) -> dict[str, list[str]]:
+    """Per-node ``-p`` overrides: every path under ``output``, and the RunConfig YAML the
+    nodes that take one share (all but the recorder)."""
     bags, checkpoints = output / "bags", output / "checkpoints"
     params = {
         "recorder": [f"output:={bags}", f"bag_name:={bag_name}"],
@@ -373,6 +375,9 @@ def node_params(output: Path, bag_name: str, planner_checkpoint: Path | None) ->
     }
     if planner_checkpoint is not None:
         params["planner"].append(f"checkpoint:={planner_checkpoint}")
+    if run_config is not None:
+        for node in ("bridge", "executor", "planner", "learner"):
+            params[node].append(f"run_config:={run_config.resolve()}")
     return params
 
 
@@ -455,7 +460,8 @@ class _Progress:
         print(text, flush=True)
 
 
-def run_demo(output: Path, minutes: float, domain_id: int) -> int:
+def run_demo(output: Path, minutes: float, domain_id: int, run_config: Path | None = None
+             ) -> int:
     output = output.resolve()
     log_dir = output / "logs"
     log_dir.mkdir(parents=True, exist_ok=True)
@@ -494,7 +500,7 @@ def run_demo(output: Path, minutes: float, domain_id: int) -> int:
     t_launch = time.monotonic()
     t_control: float | None = None
     try:
-        params = node_params(output, bag_name, planner_checkpoint)
+        params = node_params(output, bag_name, planner_checkpoint, run_config)
         for node in NODES:   # before the monitor's threads exist: fork stays simple
             procs[node] = start_node(node, params[node], log_dir, env)
         monitor = Monitor(domain_id, live)   # /rthcp/episode is latched: nothing missed
@@ -571,6 +577,16 @@ def _positive_minutes(text: str) -> float:
     return value
 
 
+def _run_config(text: str) -> Path:
+    """The file, checked now: a node refusing it at start-up would end the demo later."""
+    from rthcp_core.config import ConfigError, load_config
+    try:
+        load_config(text)
+    except ConfigError as err:
+        raise argparse.ArgumentTypeError(f"--run-config {text!r}: {err}") from None
+    return Path(text)
+
+
 def _domain(text: str) -> int:
     try:
         return validate_domain_id(int(text))
@@ -589,9 +605,12 @@ def main(argv: list[str] | None = None) -> int:
                         help="minutes of control after the graph is up (default 15)")
     parser.add_argument("--domain-id", type=_domain, default=None,
                         help="ROS_DOMAIN_ID of the graph (default: a free one in 100..200)")
+    parser.add_argument("--run-config", type=_run_config, default=None,
+                        help="a RunConfig YAML for the nodes (as config/train.yaml; e.g. "
+                             "task.velocity_estimate: midpoint); default: the defaults")
     args = parser.parse_args(argv)
     domain_id = args.domain_id if args.domain_id is not None else pick_domain_id(random.Random())
-    return run_demo(args.output, args.minutes, domain_id)
+    return run_demo(args.output, args.minutes, domain_id, args.run_config)
 
 
 if __name__ == "__main__":

@@ -11,7 +11,7 @@ import pytest
 
 from harness import REPO, new_domain_id
 from rthcp_core.diagnostics import diagnostic_values
-from rthcp_ros.demo_graph import LiveState, main, parse_status, parse_value, \
+from rthcp_ros.demo_graph import LiveState, main, node_params, parse_status, parse_value, \
     plot_learning_curve, progress_line, read_episode_rows, summarize, summary_from_log, \
     summary_text
 
@@ -111,6 +111,25 @@ def test_bad_arguments_are_refused_naming_them(args, message, capsys):
     with pytest.raises(SystemExit) as exc:
         main(args)
     assert exc.value.code == 2 and message in capsys.readouterr().err
+
+
+def test_a_run_config_goes_to_every_node_that_takes_one_and_a_bad_one_is_refused_first(
+        tmp_path, capsys):
+    good = tmp_path / "midpoint.yaml"
+    good.write_text("task:\n  velocity_estimate: midpoint\n")
+    params = node_params(tmp_path / "out", "bag", None, good)
+    for node in ("bridge", "executor", "planner", "learner"):
+        assert f"run_config:={good.resolve()}" in params[node], params[node]
+    assert not any(p.startswith("run_config") for p in params["recorder"])
+    assert not any(p.startswith("run_config") for p in node_params(tmp_path, "b", None)["bridge"])
+    bad = tmp_path / "bad.yaml"
+    bad.write_text("task:\n  velocity_estimate: kalman\n")
+    for path, message in ((bad, "velocity_estimate = 'kalman'"), (tmp_path / "none.yaml",
+                                                                   "not found")):
+        with pytest.raises(SystemExit) as exc:
+            main(["--run-config", str(path)])
+        err = capsys.readouterr().err
+        assert exc.value.code == 2 and f"--run-config {str(path)!r}" in err and message in err
 
 
 def test_demo_runs_the_graph_and_leaves_a_closed_bag_a_curve_and_a_summary(tmp_path):
