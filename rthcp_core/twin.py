@@ -173,8 +173,8 @@ class FurutaTwinEnv(gymnasium.Env):
 
     def _observe(self, angles: np.ndarray, command_v: float = 0.0,
                  first: bool = False) -> np.ndarray:
-        """``command_v``: the voltage commanded over the last tick, which is what a host
-        knows (the midpoint estimator uses it; the lag and the parameter errors it cannot)."""
+        """``command_v``: the voltage commanded over the last tick. A host knows it (the
+        midpoint estimator uses it), but not the actuator lag or the parameter errors."""
         if self._exact_velocities or first:   # at reset: the primed filter's output
             velocities = self._state[2:]
         else:

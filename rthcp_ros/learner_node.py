@@ -40,8 +40,8 @@ from rthcp_core.checkpoint import checkpoint_path, list_checkpoints, load_latest
 from rthcp_core.config import ConfigError
 from rthcp_core.messages import joint_state_sample
 from rthcp_core.node_params import LearnerParams
-from rthcp_core.transitions import TransitionBuilder
 from rthcp_core.schedule import Learner
+from rthcp_core.transitions import TransitionBuilder
 from rthcp_core.validation import InvalidInput
 from rthcp_ros import common
 

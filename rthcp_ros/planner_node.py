@@ -41,11 +41,11 @@ from trajectory_msgs.msg import JointTrajectory, JointTrajectoryPoint
 from rthcp_core.checkpoint import CheckpointError, load_checkpoint
 from rthcp_core.config import ConfigError
 from rthcp_core.controllers import make_controller
-from rthcp_core.model import make_model
-from rthcp_core.planner import HybridPlanner
 from rthcp_core.diagnostics import Rolling
 from rthcp_core.messages import ns_to_stamp, plan_points
+from rthcp_core.model import make_model
 from rthcp_core.node_params import PlannerParams
+from rthcp_core.planner import HybridPlanner
 from rthcp_core.planner_logic import DecisionJob, PlannerLogic, networks_from_payload
 from rthcp_core.td3 import TD3Agent
 from rthcp_core.validation import InvalidInput
