@@ -123,7 +123,14 @@ class ScriptedPort:
         self.configs = 0
 
     def fileno(self):
+        self._require_open()
         return self._r
+
+    def _require_open(self):
+        """A port closed by another thread (the backend's write path, on an outage) fails
+        as a closed descriptor does: os.read and select raise EBADF."""
+        if self._r is None:
+            raise OSError(9, "Bad file descriptor (port closed)")
 
     def reset_input_buffer(self):
         pass
@@ -148,7 +155,10 @@ class ScriptedPort:
         self._w = None
 
     def read(self, size):
-        data = os.read(self._r, size)
+        fd = self._r          # read once: another thread may close the port meanwhile,
+        if fd is None:        # and a closed descriptor fails with EBADF, an OSError
+            self._require_open()
+        data = os.read(fd, size)
         if not data:
             raise OSError(5, "Input/output error (unplugged)")
         return data
