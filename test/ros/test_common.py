@@ -59,5 +59,9 @@ def test_flush_publishers_waits_for_a_subscriber_to_acknowledge():
     finally:
         os.kill(listener.pid, signal.SIGCONT)
         listener.terminate()
-        listener.wait(10)
+        try:
+            listener.wait(10)
+        except subprocess.TimeoutExpired:   # a helper slow to shut DDS down, not the test's
+            listener.kill()                 # subject: it once took over 10 s on a loaded VM
+            listener.wait()
         rclpy.try_shutdown(context=context)
