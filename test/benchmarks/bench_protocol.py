@@ -134,7 +134,7 @@ def test_bench_device_state_to_joint_state_published() -> None:
                 "-p", f"serial.spin_before_state_s:={spin_s}"])
             node = BridgeNode()
             gc.freeze()   # as common.run_node does once the node is built
-            backend_read, publish_state = node.backend.read, node._publish_state
+            backend_read, publish_state = node.logic.backend.read, node._publish_state
             last = []
 
             def read(timeout_s):
@@ -150,7 +150,7 @@ def test_bench_device_state_to_joint_state_published() -> None:
                 if last:              # (the first tick may have been read unwrapped)
                     published[last[0].seq] = (last[0].host_time_s, last[1], called, done)
 
-            node.backend.read, node._publish_state = read, publish
+            node.logic.backend.read, node._publish_state = read, publish
             executor = SingleThreadedExecutor()
             executor.add_node(node)
             spinner = threading.Thread(target=executor.spin, daemon=True)
@@ -159,13 +159,13 @@ def test_bench_device_state_to_joint_state_published() -> None:
             while len(published) < ticks:
                 assert time.monotonic() < deadline, node.values()
                 time.sleep(0.2)
-            diag = node.backend.diagnostics()
+            diag = node.logic.backend.diagnostics()
             values = node.values()
         finally:
             if node is not None:
                 node._stop.set()
                 node._thread.join(2.0)
-                node.backend.close()
+                node.logic.backend.close()
                 if executor is not None:
                     executor.shutdown(timeout_sec=1.0)
                 node.destroy_node()
