@@ -90,18 +90,15 @@ class MidpointVelocityEstimator:
     voltage is required.
     """
 
-    def __init__(self, params, period_s: float, size: int = 2):
+    def __init__(self, params, period_s: float):
         from rthcp_core import physics   # it imports torch: only for those who use it
 
         if period_s <= 0:
             raise ValueError(f"period_s = {period_s!r}: must be > 0")
-        if size != 2:
-            raise ValueError(f"size = {size!r}: the prior's rates are the two joints'")
         self.period_s = period_s
-        self.size = size
         self._physics = physics
         self._coefficients = physics.coefficients(params)
-        self.reset(np.zeros(size))
+        self.reset(np.zeros(2))
 
     def reset(self, angles, velocities=None) -> None:
         """``velocities`` is not needed: each estimate comes from the last two angles."""
