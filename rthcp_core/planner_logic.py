@@ -55,8 +55,12 @@ class DecisionSchedule:
         return True
 
     def restart(self, tick: int) -> None:
-        """A new episode: its first decision is due at ``tick``, not on the old d-grid."""
+        """A new episode: its first decision is due at ``tick``, not on the old d-grid. A
+        decision the previous episode left due while busy is forgotten: back-to-back
+        episodes (sim) have no inactive tick between that would forget it, and it made the
+        new start's on-time decision count late."""
         self.next_decision = tick
+        self._due_while_busy = False
 
     def done(self) -> None:
         """The inference in flight finished (published or failed)."""

@@ -73,7 +73,10 @@ class EpisodeStarts:
     A start record names the stamp of the episode's first state. It may come before that
     state (the bridge publishes it first) or after it (the state's callback ran first):
     ``on_event`` returns the start tick at once when that state was already counted, else
-    ``on_tick`` says so at the state. Duplicates and records not newer than the newest one
+    ``on_tick`` says so at the state. While a start waits for its state, ``in_episode``
+    keeps its previous value: a stalled node handles the record (the episode topic is taken
+    first) before older states still queued, and those (homing, or the previous episode's
+    last) are not the new episode's. Duplicates and records not newer than the newest one
     applied (latched re-deliveries to a node that starts late) change nothing.
     """
 
@@ -92,13 +95,14 @@ class EpisodeStarts:
             return False, None
         self._newest = key
         self._pending_ns = None
-        self.in_episode = event.event == "start"
-        if not self.in_episode:
+        if event.event != "start":
+            self.in_episode = False
             return True, None
         newest = self.stamps.newest
         if newest is None or event.stamp_ns > newest[0] + self.stamps.tolerance_ns:
-            self._pending_ns = int(event.stamp_ns)
+            self._pending_ns = int(event.stamp_ns)      # in_episode from its state on
             return True, None
+        self.in_episode = True
         tick = self.stamps.tick_of(event.stamp_ns)
         if tick is None:       # began before this node's history: nothing of it to undo
             return True, None
@@ -110,5 +114,6 @@ class EpisodeStarts:
         if self._pending_ns is None or stamp_ns < self._pending_ns - self.stamps.tolerance_ns:
             return False
         self._pending_ns = None
+        self.in_episode = True
         self.start_tick = tick
         return True

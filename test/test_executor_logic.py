@@ -208,3 +208,23 @@ def test_duplicate_and_older_episode_records_change_nothing():
     _plan(logic, 9, 1, [0.5, 0.5])
     assert [logic.on_episode(r) for r in records] == [False, False, False]
     assert logic.in_episode and logic.on_state(T0 + 10 * DT_NS) == (2.0, True)
+
+
+def test_homing_states_still_queued_behind_a_start_record_are_not_in_the_episode():
+    # a stalled graph handles the start record (episode topic first) before the last homing
+    # states: they counted as gaps, and the planner decided from one, so the start state's
+    # decision was skipped (busy) and the ticks after the d held ticks played 0 V
+    graph, d = _Graph(d=2), 2
+    graph.event("start", 0, 0)
+    for k in range(20):
+        graph.state(k)
+    graph.event("end", 0, 19)
+    for k in range(20, 60):
+        graph.state(k)
+    graph.event("start", 1, 62)                  # states 60, 61 still queued
+    for k in range(60, 70):
+        graph.state(k)
+    assert graph.executor.gaps == 0
+    assert [tick for tick, _ in graph.decisions if tick >= 20] == [62, 64, 66, 68]
+    assert [graph.played[62 + j] for j in range(d)] == [(0.0, False)] * d
+    assert graph.played[62 + d] == (pytest.approx(0.062), True)

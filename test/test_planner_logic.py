@@ -161,3 +161,39 @@ def test_networks_from_payload_refuses_malformed_parts_as_invalid_input(label, m
     mutate(payload)
     with pytest.raises((InvalidInput, ConfigError)):
         networks_from_payload(payload)
+
+
+def test_no_decision_from_a_homing_state_handled_after_the_start_record():
+    planner = PlannerLogic(2, DT)
+    planner.on_episode(EpisodeEvent("start", 0, 0, T0))
+    for k in range(10):
+        if planner.on_state(T0 + k * DT_NS):
+            planner.schedule.done()
+    planner.on_episode(EpisodeEvent("end", 0, 9, T0 + 9 * DT_NS))
+    for k in range(10, 30):
+        assert planner.on_state(T0 + k * DT_NS) is None
+    planner.on_episode(EpisodeEvent("start", 1, 32, T0 + 32 * DT_NS))
+    assert planner.on_state(T0 + 30 * DT_NS) is None    # queued homing states: no decision
+    assert planner.on_state(T0 + 31 * DT_NS) is None
+    assert not planner.in_episode
+    job = planner.on_state(T0 + 32 * DT_NS)              # the start state decides
+    assert job is not None and job.tick == 32 and planner.pending(job) == [0.0, 0.0]
+    assert planner.stale_decisions == 0 and planner.schedule.late == 0
+
+
+def test_a_decision_late_at_the_end_of_an_episode_does_not_make_the_next_start_late():
+    # back-to-back episodes (sim): the next start comes at the tick after the end, with no
+    # inactive tick between that forgot the previous episode's due-while-busy decision
+    planner = PlannerLogic(2, DT)
+    planner.on_episode(EpisodeEvent("start", 0, 0, T0))
+    for k in range(8):
+        if planner.on_state(T0 + k * DT_NS):
+            planner.schedule.done()
+    assert planner.on_state(T0 + 8 * DT_NS) is not None     # runs long
+    assert planner.on_state(T0 + 9 * DT_NS) is None
+    assert planner.on_state(T0 + 10 * DT_NS) is None        # due while busy
+    planner.on_episode(EpisodeEvent("end", 0, 10, T0 + 10 * DT_NS))
+    planner.schedule.done()
+    planner.on_episode(EpisodeEvent("start", 1, 11, T0 + 11 * DT_NS))
+    job = planner.on_state(T0 + 11 * DT_NS)
+    assert job is not None and job.tick == 11 and planner.schedule.late == 0
