@@ -7,7 +7,8 @@ here, so a unit test reaches them without a DDS graph:
   refusing wrong names, wrong lengths, non-finite and impossible values with the field named;
 * ``plan_points`` / ``check_plan`` are the two ends of ``/rthcp/plan`` (a
   ``trajectory_msgs/JointTrajectory`` of voltages at ``time_from_start = (d + j) * dt``);
-* ``EpisodeEvent`` is one /rthcp/episode record (JSON in a ``std_msgs/String``).
+* ``EpisodeEvent`` is one /rthcp/episode record (JSON in a ``std_msgs/String``);
+  ``checkpoint_announcement_path`` reads a /rthcp/checkpoint one.
 """
 from __future__ import annotations
 
@@ -201,6 +202,43 @@ def check_plan(times_from_start_s: Sequence[float], efforts: Sequence[Sequence[f
 # --------------------------------------------------------------------------- episode records
 
 EPISODE_EVENTS = ("start", "end")
+MAX_JSON_CHARS = 65_536       # a record is ~130 characters, an announcement a path and two ints
+INT64_MAX = 2 ** 63 - 1       # stamps, ticks and episode numbers are int64 everywhere else
+
+
+def parse_json_object(what: str, text: Any, max_chars: int = MAX_JSON_CHARS) -> dict:
+    """``text`` (a std_msgs/String's data) as a JSON object, or InvalidInput naming ``what``
+    and the problem. Every failure is InvalidInput, RecursionError (deep nesting) included:
+    a node's callback catches only that, and anything else escaping it ends the node. Text
+    over ``max_chars`` (64 Ki characters by default, some 500 times a record) is refused
+    unparsed."""
+    if not isinstance(text, (str, bytes, bytearray)):
+        raise InvalidInput(f"{what} is not JSON: a {type(text).__name__}, not a string")
+    if len(text) > max_chars:
+        raise InvalidInput(f"{what} is too long: {len(text)} characters (at most {max_chars}): "
+                           f"{text!r:.80}")
+    try:
+        obj = json.loads(text)
+    except RecursionError:
+        raise InvalidInput(f"{what} is nested too deeply to parse: {text!r:.80}") from None
+    except (TypeError, ValueError) as err:      # JSONDecodeError, UnicodeDecodeError
+        raise InvalidInput(f"{what} is not JSON ({err}): {text!r:.200}") from None
+    if not isinstance(obj, dict):
+        raise InvalidInput(f"{what} must be a JSON object, got {text!r:.200}")
+    return obj
+
+
+def checkpoint_announcement_path(text: Any) -> str:
+    """The checkpoint path in a /rthcp/checkpoint announcement (the learner's
+    ``{"path": ..., "version": ..., "step": ...}``), or InvalidInput."""
+    obj = parse_json_object("checkpoint announcement", text)
+    if "path" not in obj:
+        raise InvalidInput(f"checkpoint announcement lacks 'path': {text!r:.200}")
+    path = obj["path"]
+    if not isinstance(path, str) or not path:
+        raise InvalidInput(f"checkpoint announcement path must be a non-empty string, "
+                           f"got path={path!r:.200}")
+    return path
 
 
 @dataclass(frozen=True)
@@ -230,9 +268,12 @@ class EpisodeEvent:
                                f"got event={self.event!r}")
         for name in ("episode", "tick", "stamp_ns"):
             value = getattr(self, name)
-            if isinstance(value, bool) or not isinstance(value, int) or value < 0:
-                raise InvalidInput(f"episode event {name} must be a non-negative integer, "
-                                   f"got {name}={value!r}")
+            if isinstance(value, bool) or not isinstance(value, int) or not \
+                    0 <= value <= INT64_MAX:
+                # beyond int64 no bridge sent it, and as the newest record it would make
+                # every real one after it read older
+                raise InvalidInput(f"episode event {name} must be an integer in "
+                                   f"[0, 2**63 - 1], got {name}={value!r}")
         for name in ("terminated", "evaluation", "truncated"):
             if not isinstance(getattr(self, name), bool):
                 raise InvalidInput(f"episode event {name} must be a bool, "
@@ -251,13 +292,9 @@ class EpisodeEvent:
 
     @classmethod
     def from_json(cls, text: str) -> "EpisodeEvent":
-        """Parse and validate; unknown keys are ignored so the convention can grow."""
-        try:
-            obj = json.loads(text)
-        except (TypeError, ValueError) as err:
-            raise InvalidInput(f"episode event is not JSON ({err}): {text!r:.200}") from None
-        if not isinstance(obj, dict):
-            raise InvalidInput(f"episode event must be a JSON object, got {text!r:.200}")
+        """Parse and validate; unknown keys are ignored so the convention can grow. Any
+        failure is InvalidInput (``parse_json_object``: at most ``MAX_JSON_CHARS``)."""
+        obj = parse_json_object("episode event", text)
         missing = [k for k in ("event", "episode", "tick", "stamp_ns") if k not in obj]
         if missing:
             raise InvalidInput(f"episode event lacks {missing}: {text!r:.200}")

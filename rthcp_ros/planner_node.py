@@ -42,7 +42,7 @@ from rthcp_core.checkpoint import CheckpointError, load_checkpoint
 from rthcp_core.config import ConfigError
 from rthcp_core.controllers import make_controller
 from rthcp_core.diagnostics import Rolling
-from rthcp_core.messages import ns_to_stamp, plan_points
+from rthcp_core.messages import checkpoint_announcement_path, ns_to_stamp, plan_points
 from rthcp_core.model import make_model
 from rthcp_core.node_params import PlannerParams
 from rthcp_core.planner import HybridPlanner
@@ -190,11 +190,9 @@ class PlannerNode(Node):
 
     def on_checkpoint(self, msg: String) -> None:
         try:
-            info = json.loads(msg.data)
-            path = str(info["path"])
-        except (ValueError, TypeError, KeyError) as err:
-            self.get_logger().warning(f"ignored checkpoint announcement {msg.data!r:.200}: "
-                                      f"{type(err).__name__} {err}")
+            path = checkpoint_announcement_path(msg.data)
+        except InvalidInput as err:
+            self.get_logger().warning(f"ignored checkpoint announcement: {err}")
             return
         with self._load_cond:
             self._load_queue[:] = [path]     # only the newest matters

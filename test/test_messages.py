@@ -1,13 +1,15 @@
 """rthcp_core.messages: the joint-state and plan contents, checked."""
 from __future__ import annotations
 
+import json
 import math
 
 import numpy as np
 import pytest
 
-from rthcp_core.messages import (EpisodeEvent, check_plan, joint_state_fields,
-                                 joint_state_sample, ns_to_stamp, plan_points, stamp_to_ns)
+from rthcp_core.messages import (EpisodeEvent, check_plan, checkpoint_announcement_path,
+                                 joint_state_fields, joint_state_sample, ns_to_stamp,
+                                 plan_points, stamp_to_ns)
 from rthcp_core.validation import InvalidInput
 
 DT = 0.02
@@ -122,3 +124,49 @@ def test_joint_state_values_no_pendulum_can_have_are_refused_naming_them(positio
 def test_bad_episode_events_are_refused(text, match):
     with pytest.raises(InvalidInput, match=match):
         EpisodeEvent.from_json(text)
+
+
+@pytest.mark.parametrize("text, match", [
+    ("[" * 100_000 + "]" * 100_000, "too long"),          # the review's record
+    ("[" * 2_000 + "]" * 2_000, "nested too deeply"),     # under the cap: RecursionError
+    ('{"event":"end","episode":0,"tick":0,"stamp_ns":0,"x":"' + "a" * 70_000 + '"}',
+     "too long"),
+    (b"\xff\xfe{", "not JSON"),
+    (None, "not JSON"),
+])
+def test_any_unparsable_episode_record_is_invalid_input(text, match):
+    """RecursionError escaped from_json (it caught TypeError / ValueError only) and killed
+    the node whose callback parsed it."""
+    with pytest.raises(InvalidInput, match=match):
+        EpisodeEvent.from_json(text)
+
+
+@pytest.mark.parametrize("field", ["episode", "tick", "stamp_ns"])
+@pytest.mark.parametrize("value", [2 ** 63, 10 ** 30])
+def test_episode_record_values_beyond_int64_are_refused_naming_them(field, value):
+    """A record stamped 10**30 became the newest applied; every real one was then older."""
+    fields = {"event": "end", "episode": 0, "tick": 0, "stamp_ns": T0, field: value}
+    with pytest.raises(InvalidInput, match=f"{field}={value}"):
+        EpisodeEvent(**fields)
+    with pytest.raises(InvalidInput, match=f"{field}={value}"):
+        EpisodeEvent.from_json(json.dumps(fields))
+    fields[field] = 2 ** 63 - 1                          # the largest int64 is a value
+    assert getattr(EpisodeEvent.from_json(json.dumps(fields)), field) == 2 ** 63 - 1
+
+
+@pytest.mark.parametrize("text, match", [
+    ('{"path": "/ckpt/checkpoint_00000100.pt", "version": 2}', None),
+    ("[" * 2_000 + "]" * 2_000, "nested too deeply"),
+    ("[" * 100_000 + "]" * 100_000, "too long"),
+    ('["/ckpt/a.pt"]', "JSON object"),
+    ('{"version": 2}', "lacks 'path'"),
+    ('{"path": 7}', "path must be a non-empty string"),
+    ('{"path": ""}', "path must be a non-empty string"),
+    ("{", "not JSON"),
+])
+def test_checkpoint_announcement_path_or_invalid_input(text, match):
+    if match is None:
+        assert checkpoint_announcement_path(text) == "/ckpt/checkpoint_00000100.pt"
+    else:
+        with pytest.raises(InvalidInput, match=match):
+            checkpoint_announcement_path(text)

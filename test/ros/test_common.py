@@ -65,3 +65,18 @@ def test_flush_publishers_waits_for_a_subscriber_to_acknowledge():
             listener.kill()                 # subject: it once took over 10 s on a loaded VM
             listener.wait()
         rclpy.try_shutdown(context=context)
+
+
+def test_an_episode_record_it_cannot_parse_is_logged_and_ignored():
+    """RecursionError from a deeply nested record escaped checked_episode_event and killed
+    the executor or planner (spin_once is not guarded)."""
+    from types import SimpleNamespace
+
+    from rthcp_ros import common
+
+    warnings: list[str] = []
+    node = SimpleNamespace(get_logger=lambda: SimpleNamespace(warning=warnings.append))
+    for text in ("[" * 2_000 + "]" * 2_000, "[" * 100_000 + "]" * 100_000,
+                 '{"event":"end","episode":0,"tick":0,"stamp_ns":%d}' % 10 ** 30):
+        assert common.checked_episode_event(node, SimpleNamespace(data=text)) is None
+    assert len(warnings) == 3 and all(w.startswith("ignored episode record") for w in warnings)

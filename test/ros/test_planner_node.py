@@ -49,3 +49,18 @@ def test_a_checkpoint_of_another_configuration_is_not_swapped_in(tmp_path):
     assert node.swap_failures == 1 and node._staged is None
     assert "ConfigError" in warnings[0] and "task.max_voltage_v = 8.0 there, 4.0 here" \
         in warnings[0]
+
+
+def test_a_checkpoint_announcement_it_cannot_parse_is_logged_not_raised():
+    """A deeply nested JSON announcement raised RecursionError out of on_checkpoint (it
+    caught ValueError / TypeError / KeyError only): the callback took the node down."""
+    warnings: list[str] = []
+    logger = SimpleNamespace(warning=warnings.append)
+    node = SimpleNamespace(_load_cond=threading.Condition(), _load_queue=[],
+                           get_logger=lambda: logger)
+    for text in ("[" * 2_000 + "]" * 2_000, "[" * 100_000 + "]" * 100_000, '{"step": 1}'):
+        PlannerNode.on_checkpoint(node, SimpleNamespace(data=text))
+    assert len(warnings) == 3 and node._load_queue == []
+    assert all(w.startswith("ignored checkpoint announcement") for w in warnings)
+    PlannerNode.on_checkpoint(node, SimpleNamespace(data='{"path": "/c/a.pt", "step": 1}'))
+    assert node._load_queue == ["/c/a.pt"] and len(warnings) == 3
