@@ -276,3 +276,20 @@ def test_one_far_future_stamp_does_not_make_the_next_episodes_states_old():
     # time that really jumps (a bridge restarted an hour later) is confirmed by its next state
     builder.add_sample(JointSample(T0 + 7200 * 10**9 + DT_NS, np.zeros(4), 1.0))
     assert builder._newest_ns == T0 + 7200 * 10**9 + DT_NS and builder.lone_samples == 1
+
+
+@pytest.mark.parametrize("gap_periods, joined", [(1.2, True), (1.3, False), (0.7, False),
+                                                 (2.0, False)])
+def test_a_transition_joins_stamps_one_period_apart_within_a_quarter_period(gap_periods,
+                                                                             joined):
+    """What the README states (it said the chain broke only at a gap over 1.5 dt): a
+    1.3 dt gap already breaks it."""
+    builder = TransitionBuilder(TaskConfig())
+    stamps = [T0, T0 + DT_NS, T0 + DT_NS + int(gap_periods * DT_NS)]
+    stamps.append(stamps[-1] + DT_NS)
+    builder.add_event(EpisodeEvent("start", 0, 0, stamps[0]))
+    for stamp in stamps:
+        builder.add_sample(JointSample(stamp, np.zeros(4), 1.0))
+    builder.add_event(EpisodeEvent("end", 0, 3, stamps[-1]))
+    (episode,) = builder.pop_finished(final=True)
+    assert len(episode.transitions) == (3 if joined else 2)
