@@ -203,7 +203,8 @@ class SerialBackend:
     and reopening would discard the frames that are about to arrive. Only silence for
     ``stall_reopen_s`` reopens the port. Either way the outage is counted and its cause kept.
     A firmware of another protocol version or one refusing the Config raises DeviceError:
-    those need a person, not a retry.
+    those need a person, not a retry. "closed" is final until the next ``open``: a ``read``
+    or ``write`` running in another thread when ``close`` lands does not reopen the port.
 
     Missed ticks are device ticks never delivered: in-stream sequence gaps, and across an
     outage the sequence jump from the last State before it to the first one after it. A
@@ -271,6 +272,7 @@ class SerialBackend:
         self.outage_cause = ""                # the error that began the latest outage
         self.outage_s_total = 0.0
         self._io_lock = threading.RLock()     # write() may run in another thread than read()
+        self._closes = 0                      # close() calls: a reopen racing one is dropped
 
     # ---------------------------------------------------------------- lifecycle
 
@@ -304,6 +306,8 @@ class SerialBackend:
         try:
             while self.phase != "streaming":
                 now = time.monotonic()
+                if self.phase == "closed":     # close() in another thread meanwhile
+                    raise DeviceError(f"{self.config.port!r}: closed during open()")
                 if now >= deadline or self.phase == "disconnected":
                     error = self.last_error or (
                         f"no answer to the handshake within {self.config.handshake_timeout_s}"
@@ -315,18 +319,21 @@ class SerialBackend:
             raise
 
     def close(self) -> None:
-        """0 V, then release the port; idempotent, never raises."""
-        if self.phase == "closed" and self._port is None:
-            return
-        if self._port is not None:
-            try:
-                self._send_command(0)
-                self._port.flush()
-            except Exception:  # noqa: BLE001 - best effort on a possibly dead port
-                pass
-        self._release()
-        self._end_outage(time.monotonic())
-        self.phase = "closed"
+        """0 V, then release the port; idempotent, never raises. Under the I/O lock, so a
+        read() or write() in another thread sees the backend either open or closed."""
+        with self._io_lock:
+            self._closes += 1
+            if self.phase == "closed" and self._port is None:
+                return
+            if self._port is not None:
+                try:
+                    self._send_command(0)
+                    self._port.flush()
+                except Exception:  # noqa: BLE001 - best effort on a possibly dead port
+                    pass
+            self._release()
+            self._end_outage(time.monotonic())
+            self.phase = "closed"
         _LIVE.discard(self)
 
     def reset(self, seed: int | None = None) -> bool:
@@ -337,10 +344,12 @@ class SerialBackend:
     def read(self, timeout_s: float) -> Sample | None:
         """The next State as a Sample (FIFO, none skipped), or None after ``timeout_s``."""
         if self.phase == "closed":
-            raise DeviceError("SerialBackend.read before open()")
+            raise DeviceError("SerialBackend.read before open() or after close()")
         deadline = time.monotonic() + max(0.0, float(timeout_s))
         try:
             while True:
+                if self.phase == "closed":     # close() in another thread meanwhile
+                    raise DeviceError(f"{self.config.port!r}: closed during read()")
                 if self._queue:
                     return self._queue.popleft()
                 now = time.monotonic()
@@ -438,7 +447,8 @@ class SerialBackend:
                     "taking bytes)")
 
     def _zero_quietly(self) -> None:
-        if self._port is not None and self.phase == "streaming":
+        """0 V wherever write() would send it: streaming, or stalled (the port is open)."""
+        if self._port is not None and self.phase in ("streaming", "stalled"):
             try:
                 self._send_command(0)
             except Exception:  # noqa: BLE001 - the caller's exception matters more
@@ -460,22 +470,33 @@ class SerialBackend:
             if _serial is None:   # pragma: no cover
                 raise DeviceError("pyserial is not installed")
             factory = _serial.Serial
-        self._port = factory(port=c.port, baudrate=c.baud, timeout=0,
-                             write_timeout=c.write_timeout_s)
-        self._port.reset_input_buffer()
-        self._parser.reset()
-        self._reopened = self._outage_started is not None
-        self.phase = "hello"
-        self._phase_deadline = now + c.handshake_timeout_s
-        self._last_rx = now
-        self._send(proto.Hello(proto.PROTOCOL_VERSION, HOST_NAME, HOST_VERSION))
-        self._last_sent = now
+        closes = self._closes
+        port = factory(port=c.port, baudrate=c.baud, timeout=0,
+                       write_timeout=c.write_timeout_s)
+        with self._io_lock:
+            if self._closes != closes:   # close() in another thread meanwhile: stay closed
+                try:
+                    port.close()
+                except Exception:  # noqa: BLE001
+                    pass
+                return
+            self._port = port
+            port.reset_input_buffer()
+            self._parser.reset()
+            self._reopened = self._outage_started is not None
+            self.phase = "hello"
+            self._phase_deadline = now + c.handshake_timeout_s
+            self._last_rx = now
+            self._send(proto.Hello(proto.PROTOCOL_VERSION, HOST_NAME, HOST_VERSION))
+            self._last_sent = now
 
     def _outage(self, error: BaseException | str, now: float) -> None:
         with self._io_lock:
             self._outage_locked(error, now)
 
     def _outage_locked(self, error: BaseException | str, now: float) -> None:
+        if self.phase == "closed":    # close() released the port: no outage, no reconnect
+            return
         self.last_error = str(error)
         if self._outage_started is None:
             self._outage_started = now
@@ -523,10 +544,10 @@ class SerialBackend:
                     return
                 self._last_sent = now
             wait_s = min(wait_s, _RETRANSMIT_S, max(0.0, self._phase_deadline - now))
-        port = self._port     # write() in another thread may drop it on an I/O error
+        port = self._port     # write() or close() in another thread may drop it
         if port is None:      # ... and a phase change here may have overwritten its outage
             with self._io_lock:
-                if self._port is None and self.phase != "disconnected":
+                if self._port is None and self.phase not in ("disconnected", "closed"):
                     self._outage_locked("the port was closed meanwhile", now)
             return
         polling = False
@@ -555,8 +576,11 @@ class SerialBackend:
             self.counters["polled_reads"] += polling
             before = self._parser.stats.frames
             try:
-                for msg in self._parser.feed(data):
-                    self._handle(msg, rx_s)        # may answer (Config, Hello) on the port
+                with self._io_lock:   # no close() between the phase checks and the changes
+                    if self.phase == "closed":
+                        return
+                    for msg in self._parser.feed(data):
+                        self._handle(msg, rx_s)    # may answer (Config, Hello) on the port
             except _SERIAL_ERRORS as exc:
                 self._outage(exc, time.monotonic())
                 return

@@ -245,6 +245,7 @@ class FirmwareEmulator:
     def _reset_firmware(self) -> None:
         self._config: proto.Config | None = None
         self._host_version_ok = False
+        self._version_mismatch = False   # the latest Hello since power-on spoke another version
         self._command_mv = 0
         self._output_mv = 0
         self._clamped = False
@@ -285,7 +286,7 @@ class FirmwareEmulator:
         if self._fault_flag:
             flags |= proto.StatusFlag.FAULT
             self._fault_flag = False
-        if not self._host_version_ok and self.stats["hello_mismatch"]:
+        if self._version_mismatch:
             flags |= proto.StatusFlag.VERSION_MISMATCH
         counts_per_rev = cfg.counts_per_rev if cfg is not None else 2048
         if self._encoders[0].counts_per_rev != counts_per_rev:
@@ -328,6 +329,7 @@ class FirmwareEmulator:
             self.stats["hellos"] += 1
             self._send(self.hello)
             self._host_version_ok = msg.protocol_version == self.hello.protocol_version
+            self._version_mismatch = not self._host_version_ok
             if not self._host_version_ok:
                 self.stats["hello_mismatch"] += 1
                 self._config = None        # a host of another version must not drive the motor

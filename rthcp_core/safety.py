@@ -4,7 +4,9 @@ The bridge passes every state it reads through ``SafetyLayer.check_state`` and e
 command through ``SafetyLayer.filter_command``, and each tick writes ``SafetyLayer.output``
 to the backend. A trip (rotor past its limit, a joint too fast) forces 0 V and tells the
 bridge to end the episode; it stays latched until the state is back inside a smaller
-re-arm region (hysteresis), so a rotor hovering at the limit cannot chatter the motor.
+re-arm region (hysteresis: the rotor within rotor_rearm_rad and both joints below
+velocity_rearm_fraction of their limits, whichever limit tripped), so a rotor hovering at
+the limit cannot chatter the motor.
 
 Sign convention (physics.motor_torque): a positive voltage drives theta negative, so a
 voltage with the sign of theta pushes the rotor back towards the centre.
@@ -80,18 +82,18 @@ class SafetyLayer:
             self._state_non_finite = False
             theta = abs(float(angles[0]))
             self._theta = float(angles[0])
+            limits = np.array([c.rotor_velocity_limit_rad_s, c.pendulum_velocity_limit_rad_s])
+            speed = np.abs(velocities)
             if theta > c.rotor_limit_rad and not self._rotor_tripped:
                 self._rotor_tripped = True
                 self.trips[ROTOR_LIMIT] += 1
-            elif theta < c.rotor_rearm_rad:
-                self._rotor_tripped = False
-            limits = np.array([c.rotor_velocity_limit_rad_s, c.pendulum_velocity_limit_rad_s])
-            speed = np.abs(velocities)
             if (speed > limits).any() and not self._velocity_tripped:
                 self._velocity_tripped = True
                 self.trips[VELOCITY_LIMIT] += 1
-            elif (speed < c.velocity_rearm_fraction * limits).all():
-                self._velocity_tripped = False
+            # one re-arm region for every trip: the rotor back inside AND the joints slow
+            # (the config makes it disjoint from both limits, so no trip re-arms at once)
+            if theta < c.rotor_rearm_rad and (speed < c.velocity_rearm_fraction * limits).all():
+                self._rotor_tripped = self._velocity_tripped = False
         now = self.tripped
         if now is not None and was is None:
             self._held_v, self._held_homing = 0.0, False

@@ -531,3 +531,100 @@ def test_serial_midpoint_rates_are_the_twins_for_the_same_counts_and_voltages():
     for k in range(len(states) - 1):
         np.testing.assert_allclose(samples[k + 1].velocities_rad_s, twin_rates[k], atol=1e-9)
     assert samples[1].applied_voltage_v == pytest.approx(volts_mv[1] / 1000)
+
+
+# --------------------------------------------------------------------------- close() is final
+
+def test_close_from_another_thread_while_read_waits_stays_closed():
+    """close() while read() waits in the other thread: the reader's wake-up on the released
+    port used to count an outage, reopen a port, handshake and stream; 'closed' is final."""
+    from rthcp_core import backends
+    first = ScriptedPort(_states([0]))
+    second = ScriptedPort(_states([60], t0_us=60 * 20_000))
+    backend, opened = _scripted_backend([first, second], stall_timeout_s=5.0,
+                                        stall_reopen_s=5.0)
+    backend.open()
+    _read_n(backend, 1)
+    errors: list[BaseException] = []
+
+    def reader():
+        try:
+            backend.read(1.0)
+        except DeviceError as exc:
+            errors.append(exc)
+    thread = threading.Thread(target=reader)
+    thread.start()
+    time.sleep(0.1)                                  # the reader waits in select
+    backend.close()
+    thread.join(timeout=3.0)
+    assert not thread.is_alive()
+    assert len(errors) == 1 and "closed" in str(errors[0])
+    assert backend.phase == "closed" and len(opened) == 1 and second.configs == 0
+    backend.write(2.0)                               # dropped, as on any closed backend
+    assert first.commands == [0] and second.commands == []
+    assert backend.diagnostics()["writes_dropped"] == 1 and backend not in backends._LIVE
+    with pytest.raises(DeviceError, match="before open"):
+        backend.read(0.05)
+
+
+def test_close_landing_inside_a_write_stays_closed():
+    """write() passed its phase check, then another thread's close() released the port:
+    the failed send used to leave 'disconnected', and the next read() reconnected."""
+    first = ScriptedPort(_states([0]))
+    second = ScriptedPort(_states([60], t0_us=60 * 20_000))
+    backend, opened = _scripted_backend([first, second])
+    backend.open()
+    _read_n(backend, 1)
+    send = backend._send_command
+
+    def close_then_send(voltage_mv):
+        backend._send_command = send
+        backend.close()                              # the other thread's close() lands here
+        send(voltage_mv)
+    backend._send_command = close_then_send
+    backend.write(1.0)
+    assert backend.phase == "closed"
+    with pytest.raises(DeviceError, match="before open"):
+        backend.read(0.2)
+    assert backend.phase == "closed" and len(opened) == 1 and second.configs == 0
+
+
+def test_close_landing_during_a_reconnect_releases_the_new_port():
+    """close() while read() reopens the port after an outage: the port it opened is let go
+    unused, no handshake, and read() raises DeviceError."""
+    first = ScriptedPort(_states([0]))
+    second = ScriptedPort(_states([60], t0_us=60 * 20_000))
+    backend, opened = None, []
+
+    def factory(**kwargs):
+        if opened:
+            backend.close()                          # the other thread's close() lands here
+        opened.append([first, second][len(opened)])
+        return opened[-1]
+    backend = SerialBackend(SerialConfig(port="scripted", reconnect_backoff_s=0.01),
+                            serial_factory=factory)
+    backend.open()
+    _read_n(backend, 1)
+    first.unplug()
+    with pytest.raises(DeviceError, match="closed"):
+        _read_n(backend, 1)
+    assert backend.phase == "closed" and len(opened) == 2
+    assert second.configs == 0 and second._r is None          # released, never used
+
+
+def test_an_exception_escaping_read_while_stalled_commands_0_v():
+    """Ctrl-C in read() during a stall: the port is still open and 0 V may go out (as
+    write() allows then), so it must, over the non-zero command held before the stall."""
+    port = ScriptedPort(_states([0]))
+    backend, _ = _scripted_backend([port], stall_timeout_s=0.1, stall_reopen_s=5.0)
+    with backend:
+        _read_n(backend, 1)
+        backend.write(2.0)
+        assert backend.read(0.3) is None and backend.phase == "stalled"
+
+        def interrupted(*args, **kwargs):
+            raise KeyboardInterrupt
+        backend._pump = interrupted
+        with pytest.raises(KeyboardInterrupt):
+            backend.read(0.1)
+        assert port.commands == [2000, 0]

@@ -527,3 +527,23 @@ def test_a_new_config_starts_from_zero_volts_with_the_watchdog_unarmed():
             assert not state.flags & (StatusFlag.CLAMPED | StatusFlag.WATCHDOG), (now, state)
     finally:
         emu.stop()
+
+
+def test_a_reboot_clears_the_version_mismatch_flag():
+    """As the C core (device init): the flag reports the latest Hello since power-on, so a
+    rebooted board that has heard no Hello yet does not report VERSION_MISMATCH."""
+    from rthcp_core.protocol import Hello
+    emu = FirmwareEmulator(seed=0)
+    emu.state_log = {}
+    emu._handle(Hello(2, "other-host"), 0.0)           # a host of another version
+    emu._tick(0.0)
+    assert emu.state_log[0].flags & StatusFlag.VERSION_MISMATCH
+    emu._reboot(0.01)
+    emu._tick(0.02)
+    assert not emu.state_log[0].flags & StatusFlag.VERSION_MISMATCH
+    emu._handle(Hello(2, "other-host"), 0.03)          # the latest Hello decides
+    emu._tick(0.04)
+    assert emu.state_log[1].flags & StatusFlag.VERSION_MISMATCH
+    emu._handle(Hello(1, "rthcp-host"), 0.05)
+    emu._tick(0.06)
+    assert not emu.state_log[2].flags & StatusFlag.VERSION_MISMATCH

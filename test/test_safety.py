@@ -211,3 +211,21 @@ def test_homing_settles_only_after_settle_ticks_consecutive_still_centred_ticks(
 def test_homing_refuses_a_non_finite_state():
     with pytest.raises(InvalidInput, match="non-finite"):
         HomingRoutine().step((math.nan, 0.0), STILL)
+
+
+@pytest.mark.parametrize("trip, one_condition", [
+    ((2.1, 0.0, 0.0, 0.0), (1.4, 0.0, 25.0, 0.0)),   # rotor limit; back inside, but 25 > 15
+    ((0.0, 0.0, 31.0, 0.0), (1.9, 0.0, 1.0, 0.0)),   # velocity limit; slow, but 1.9 > 1.5
+])
+def test_a_trip_rearms_only_with_the_rotor_back_inside_and_the_speeds_low(trip, one_condition):
+    """README: a trip stays until the rotor is within rotor_rearm_rad AND the speeds are
+    below half their limits, whichever limit tripped."""
+    safety = layer()
+    reason = safety.check_state(trip[:2], trip[2:])
+    assert reason in (ROTOR_LIMIT, VELOCITY_LIMIT)
+    # only one of the two conditions holds: still tripped (as the same trip)
+    assert safety.check_state(one_condition[:2], one_condition[2:]) == reason
+    assert safety.filter_command(1.0, 0) == (0.0, reason)
+    assert safety.check_state((1.4, 0.0), (1.0, 0.0)) is None        # both: re-armed
+    assert safety.filter_command(1.0, 1) == (1.0, None)
+    assert sum(safety.trips.values()) == 1
