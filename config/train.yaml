@@ -77,6 +77,8 @@ td3:
   exploration_noise_start: 0.5
   exploration_noise_end: 0.1
   exploration_decay_steps: 15000
+  # not in the paper: keeps the actor's tanh out of saturation (README, TD3); 0 = off
+  actor_preactivation_l2: 0.001
 
 planner:
   population: 500

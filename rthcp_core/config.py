@@ -201,6 +201,10 @@ class TD3Config:
     exploration_noise_start: float = 0.5  # std of the exploration noise at step 0 (normalised)
     exploration_noise_end: float = 0.1   # ... its std once decayed (linearly)
     exploration_decay_steps: int = 15000  # ... over this many environment steps
+    # not in the paper: weight of mean(pre-tanh activation^2) in the actor loss. Without it
+    # the actor can saturate for good (tanh' ~ 0 while Adam goes on pushing outwards): 3 of
+    # 13 earlier runs did, and their critics learned a bang-bang policy's values. 0 = off
+    actor_preactivation_l2: float = 1e-3
 
     def __post_init__(self) -> None:
         _require(len(self.hidden_sizes) >= 1 and all(isinstance(h, int) and h > 0
@@ -209,7 +213,7 @@ class TD3Config:
         _positive(self, "actor_lr", "critic_lr", "tau", "policy_delay", "batch_size",
                   "exploration_decay_steps")
         _non_negative(self, "policy_noise", "noise_clip", "exploration_noise_start",
-                      "exploration_noise_end")
+                      "exploration_noise_end", "actor_preactivation_l2")
         _require(0.0 <= self.gamma <= 1.0, "TD3Config.gamma", self.gamma, "must lie in [0, 1]")
         _require(self.tau <= 1.0, "TD3Config.tau", self.tau, "must be <= 1")
 

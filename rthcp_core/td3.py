@@ -48,6 +48,12 @@ class Actor(nn.Module):
     def forward(self, features: torch.Tensor) -> torch.Tensor:
         return torch.tanh(self.net(features))
 
+    def forward_with_preactivation(self, features: torch.Tensor
+                                   ) -> tuple[torch.Tensor, torch.Tensor]:
+        """(action, pre-tanh activation): the actor loss penalises the second."""
+        preactivation = self.net(features)
+        return torch.tanh(preactivation), preactivation
+
 
 class Critic(nn.Module):
     """Q(features, action) -> [B, 1], the action concatenated to the features at the input."""
@@ -164,11 +170,15 @@ class TD3Agent:
         if self.updates % cfg.policy_delay == 0:
             # the critic is only differentiated w.r.t. its input action here
             self.critic1.requires_grad_(False)
-            actor_loss = -self.critic1(feats, self.actor(feats)).mean()
+            policy_action, preactivation = self.actor.forward_with_preactivation(feats)
+            actor_loss = -self.critic1(feats, policy_action).mean()
             self.critic1.requires_grad_(True)
             self._require_finite_loss("actor_loss", actor_loss)
+            # a saturated tanh passes the critic's gradient as ~0, and Adam's normalised
+            # steps go on pushing outwards on its sign alone: the penalty keeps a way back
+            penalty = cfg.actor_preactivation_l2 * preactivation.square().mean()
             self.actor_optimizer.zero_grad(set_to_none=True)
-            actor_loss.backward()
+            (actor_loss + penalty).backward()
             self.actor_optimizer.step()
             with torch.no_grad():
                 torch._foreach_lerp_(self._polyak_target, self._polyak_online, cfg.tau)

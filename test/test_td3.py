@@ -7,7 +7,7 @@ import pytest
 import torch
 
 from rthcp_core import task
-from rthcp_core.config import TD3Config
+from rthcp_core.config import ConfigError, TD3Config
 from rthcp_core.td3 import Actor, Critic, TD3Agent
 from rthcp_core.validation import InvalidInput
 
@@ -113,8 +113,9 @@ def test_learns_a_one_step_bandit():
     """reward = -(a - 0.3)^2, gamma = 0: the greedy action is 0.3 in every state.
 
     The young critic is nearly linear in a, so the actor first saturates at a bound and
-    comes back once Q has curved: about 300 updates for this seed; seeds 1-5 all land within
-    0.05 by 500, seed 0 only by 2000 (measured), so this is TD3's behaviour, not a flake.
+    comes back once Q has curved. With the pre-tanh penalty (the default) seeds 0-5 all land
+    within 0.05 by 400 updates; without it seeds 1-5 did by 500 and seed 0 only by 800
+    (measured), so this is TD3's behaviour, not a flake.
     """
     cfg = dataclasses.replace(TD3Config(), gamma=0.0)   # the paper's 400-300 nets
     agent = TD3Agent(cfg, seed=1)
@@ -126,6 +127,45 @@ def test_learns_a_one_step_bandit():
                       "next_state": states, "not_done": torch.ones(64, 1)})
     actions = agent.policy(torch.randn(100, 4, generator=g))
     assert float((actions - 0.3).abs().max()) < 0.1
+
+
+class _LinearCritic(torch.nn.Module):
+    """Q = slope * a: a critic whose gradient says "more" (or "less") everywhere."""
+
+    def __init__(self, slope: float) -> None:
+        super().__init__()
+        self.slope = slope
+
+    def forward(self, features: torch.Tensor, action: torch.Tensor) -> torch.Tensor:
+        return self.slope * action
+
+
+@pytest.mark.parametrize("penalty", [0.0, 1e-3])
+def test_an_actor_pushed_into_saturation_comes_back_only_with_the_penalty(penalty):
+    """The trap 3 of 13 RT-HCP runs fell into: pushed to a bound long enough, tanh passes
+    ~0 gradient and the actor stays there when the critic turns; the pre-tanh penalty keeps
+    it recoverable (200 actor steps back to the other bound, measured)."""
+    cfg = dataclasses.replace(SMALL, policy_delay=1, actor_preactivation_l2=penalty)
+    agent = TD3Agent(cfg, seed=0)
+    agent.critic1 = _LinearCritic(10.0)
+    states = torch.randn(64, 4, generator=torch.Generator().manual_seed(0))
+    batch = {"state": states, "action": torch.zeros(64, 1), "reward": torch.zeros(64, 1),
+             "next_state": states, "not_done": torch.ones(64, 1)}
+    for _ in range(1000):
+        agent.update(batch)
+    assert float(agent.policy(states).min()) > 0.99          # saturated, either way
+    agent.critic1.slope = -10.0
+    for _ in range(200):
+        agent.update(batch)
+    if penalty:
+        assert float(agent.policy(states).max()) < -0.99     # followed the critic back
+    else:
+        assert float(agent.policy(states).min()) > 0.99      # stuck at the old bound
+
+
+def test_pre_tanh_penalty_config_is_validated():
+    with pytest.raises(ConfigError, match="actor_preactivation_l2"):
+        TD3Config(actor_preactivation_l2=-1.0)
 
 
 def test_policy_delay_and_polyak_targets():
