@@ -105,13 +105,13 @@ class LiveState:
             self._bridge_return(values)
 
     def on_episode(self, text: str) -> None:
+        from rthcp_core.messages import EpisodeEvent, InvalidInput
         try:
-            record = json.loads(text)
-            episode = int(record["episode"])
-        except (ValueError, KeyError, TypeError):
+            record = EpisodeEvent.from_json(text)
+        except InvalidInput:        # the nodes log it; the summary just does not count it
             return
-        self.kinds[episode] = "eval" if record.get("evaluation") else "train"
-        if record.get("event") == "start":
+        self.kinds[record.episode] = "eval" if record.evaluation else "train"
+        if record.event == "start":
             self.started = True
 
     def _bridge_return(self, values: Mapping[str, Any]) -> None:

@@ -48,6 +48,7 @@ def test_live_state_attributes_bridge_returns_to_train_and_eval_episodes():
     assert live.last_return == {"train": 42.5, "eval": 120.0}
     assert live.best_eval_return == 120.0 and live.returns_seen == 2
     live.on_episode("not json")                                         # ignored
+    live.on_episode("[" * 30_000 + "]" * 30_000)           # too deep for json: ignored too
     assert live.kinds == {0: "train", 1: "eval"}
 
 
