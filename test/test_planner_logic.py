@@ -163,12 +163,18 @@ def test_networks_from_payload_refuses_malformed_parts_as_invalid_input(label, m
         networks_from_payload(payload)
 
 
-def test_no_decision_from_a_homing_state_handled_after_the_start_record():
+def _episode_0_with_instant_decisions(ticks: int) -> PlannerLogic:
+    """d = 2, episode 0 started at T0, its first ``ticks`` states decided at once."""
     planner = PlannerLogic(2, DT)
     planner.on_episode(EpisodeEvent("start", 0, 0, T0))
-    for k in range(10):
+    for k in range(ticks):
         if planner.on_state(T0 + k * DT_NS):
             planner.schedule.done()
+    return planner
+
+
+def test_no_decision_from_a_homing_state_handled_after_the_start_record():
+    planner = _episode_0_with_instant_decisions(10)
     planner.on_episode(EpisodeEvent("end", 0, 9, T0 + 9 * DT_NS))
     for k in range(10, 30):
         assert planner.on_state(T0 + k * DT_NS) is None
@@ -184,11 +190,7 @@ def test_no_decision_from_a_homing_state_handled_after_the_start_record():
 def test_a_decision_late_at_the_end_of_an_episode_does_not_make_the_next_start_late():
     # back-to-back episodes (sim): the next start comes at the tick after the end, with no
     # inactive tick between that forgot the previous episode's due-while-busy decision
-    planner = PlannerLogic(2, DT)
-    planner.on_episode(EpisodeEvent("start", 0, 0, T0))
-    for k in range(8):
-        if planner.on_state(T0 + k * DT_NS):
-            planner.schedule.done()
+    planner = _episode_0_with_instant_decisions(8)
     assert planner.on_state(T0 + 8 * DT_NS) is not None     # runs long
     assert planner.on_state(T0 + 9 * DT_NS) is None
     assert planner.on_state(T0 + 10 * DT_NS) is None        # due while busy
