@@ -201,10 +201,10 @@ class TD3Config:
     exploration_noise_start: float = 0.5  # std of the exploration noise at step 0 (normalised)
     exploration_noise_end: float = 0.1   # ... its std once decayed (linearly)
     exploration_decay_steps: int = 15000  # ... over this many environment steps
-    # not in the paper: weight of mean(pre-tanh activation^2) in the actor loss. Without it
-    # the actor can saturate for good (tanh' ~ 0 while Adam goes on pushing outwards): 3 of
-    # 13 earlier runs did, and their critics learned a bang-bang policy's values. 0 = off
-    actor_preactivation_l2: float = 1e-3
+    # not in the paper: without it the actor can saturate for good (tanh' ~ 0 while Adam
+    # goes on pushing outwards): 3 of 13 earlier runs did, and their critics learned a
+    # bang-bang policy's values
+    actor_preactivation_l2: float = 1e-3  # weight of mean(pre-tanh^2) in the actor loss; 0 = off
 
     def __post_init__(self) -> None:
         _require(len(self.hidden_sizes) >= 1 and all(isinstance(h, int) and h > 0
