@@ -142,7 +142,7 @@ class _LinearCritic(torch.nn.Module):
 
 @pytest.mark.parametrize("penalty", [0.0, 1e-3])
 def test_an_actor_pushed_into_saturation_comes_back_only_with_the_penalty(penalty):
-    """The trap 3 of 13 RT-HCP runs fell into: pushed to a bound long enough, tanh passes
+    """The trap 3 of 13 runs checked fell into: pushed to a bound long enough, tanh passes
     ~0 gradient and the actor stays there when the critic turns; the pre-tanh penalty keeps
     it recoverable (200 actor steps back to the other bound, measured)."""
     cfg = dataclasses.replace(SMALL, policy_delay=1, actor_preactivation_l2=penalty)
