@@ -1,4 +1,4 @@
-"""`rthcp`: train, evaluate, calibrate and benchmark RT-HCP on the simulated twin.
+"""`rthcp`: train, evaluate, compare, calibrate and benchmark RT-HCP on the simulated twin.
 
 Every flag overrides one RunConfig field; everything else comes from the YAML given with
 --config (see config/train.yaml) or the dataclass defaults, and the resolved config is
@@ -58,6 +58,21 @@ def cmd_evaluate(args) -> int:
     report = evaluate(args.checkpoint, args.episodes, out)
     print(report_json({k: v for k, v in report.items() if k != "per_episode"}))
     print(f"trajectory plot: {out / 'trajectory.png'}")
+    return 0
+
+
+def cmd_compare(args) -> int:
+    from rthcp_core import compare
+    runs = [compare.load_run(path) for path in args.runs]
+    if args.evaluate:
+        runs = compare.evaluate_missing(runs, args.evaluate)
+    result = compare.compare(runs, args.threshold)
+    print(compare.format_table(result))
+    out = Path(args.output)
+    out.mkdir(parents=True, exist_ok=True)
+    (out / "compare.json").write_text(report_json(result))
+    compare.plot(runs, result, out / "learning_curves.png")
+    print(f"written: {out / 'compare.json'}, {out / 'learning_curves.png'}")
     return 0
 
 
@@ -149,6 +164,22 @@ def build_parser() -> argparse.ArgumentParser:
                    help="evaluation episodes, without exploration noise (default 10)")
     p.add_argument("--output", help="output directory (default <run>/evaluation)")
     p.set_defaults(func=cmd_evaluate)
+
+    p = sub.add_parser("compare", help="runs side by side: steps to 300, final policies",
+                       description="Groups `rthcp train` runs whose configs differ only in "
+                       "the seed and reports per group the median steps to the success "
+                       "return and each seed's final policy (Table II figures from "
+                       "<run>/evaluation/, as `rthcp evaluate` leaves them).")
+    p.add_argument("runs", nargs="+", help="run directories (the --output of rthcp train)")
+    p.add_argument("--evaluate", type=_count, metavar="EPISODES",
+                   help="evaluate each run's newest checkpoint over EPISODES episodes where "
+                   "its evaluation is missing or older")
+    p.add_argument("--threshold", type=float,
+                   help="the return to count steps to (default: each run's "
+                   "task.success_return, 300)")
+    p.add_argument("--output", default="runs/compare",
+                   help="where compare.json and learning_curves.png go (default runs/compare)")
+    p.set_defaults(func=cmd_compare)
 
     p = sub.add_parser("calibrate", help="measure T_i per planning horizon (Table I)",
                        description="Times the planner at each horizon; with "

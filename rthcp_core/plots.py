@@ -1,4 +1,5 @@
-"""The two figures a run leaves behind: learning curve (paper Fig. 4) and trajectory (Fig. 5)."""
+"""The two figures a run leaves behind: learning curve (paper Fig. 4) and trajectory (Fig. 5);
+and the learning curves of several runs side by side (``rthcp compare``)."""
 from __future__ import annotations
 
 from pathlib import Path
@@ -20,6 +21,20 @@ def learning_curve(rows: list[dict], path: Path, title: str, threshold: float = 
         std = np.array([r["eval_return_std"] for r in series])
         ax.plot(steps, mean, marker="o", label=label)
         ax.fill_between(steps, mean - std, mean + std, alpha=0.2)
+    return save_returns_plot(fig, ax, path, threshold, "environment steps", "evaluation return",
+                             legend_loc="lower right")
+
+
+def grouped_learning_curves(groups: dict[str, list[list[dict]]], path: Path,
+                            threshold: float = 300.0) -> Path:
+    """Evaluation return vs environment steps of several runs, one colour per group (the
+    seeds of one configuration), so a group's spread over seeds shows."""
+    fig, ax = plt.subplots(figsize=(7, 4))
+    for index, (label, curves) in enumerate(groups.items()):
+        for i, rows in enumerate(curves):
+            ax.plot([r["step"] for r in rows], [r["eval_return_mean"] for r in rows],
+                    color=f"C{index % 10}", marker=".", linewidth=1,
+                    label=label if i == 0 else None)
     return save_returns_plot(fig, ax, path, threshold, "environment steps", "evaluation return",
                              legend_loc="lower right")
 

@@ -5,7 +5,7 @@ Full study (the issue's target: 3 seeds, d = calibrated and d = 2, all unmodeled
     .venv/bin/python test/benchmarks/bench_learning.py --seeds 0 1 2 --delays 0 2
 
 Each run is a separate `rthcp train` process with one torch thread; ``--jobs`` run side by
-side. Prints one line per run and a summary table, and writes ``results.json`` and a
+side by side. Prints the `rthcp compare` table of the runs and writes ``results.json`` and a
 combined learning-curve PNG into ``--out``. Under pytest (``make bench``) a single seed of
 each algorithm runs; set RTHCP_BENCH_SEEDS="0 1 2" for more.
 """
@@ -13,15 +13,15 @@ from __future__ import annotations
 
 import argparse
 import json
-import math
 import os
-import statistics
 import subprocess
 import sys
 import time
 from pathlib import Path
 
 ROOT = Path(__file__).resolve().parents[2]
+sys.path.insert(0, str(ROOT))
+from rthcp_core import compare  # noqa: E402
 
 
 def _delays(algorithm: str, delays: list[int]) -> list[int]:
@@ -45,19 +45,6 @@ def _launch(algorithm: str, delay: int, seed: int, steps: int, out: Path,
     return subprocess.Popen(cmd, cwd=ROOT, stdout=log, stderr=subprocess.STDOUT, env=env)
 
 
-def _evaluate(run_dir: Path, episodes: int) -> dict:
-    """Final-policy figures of a run, computed once and kept in final_policy.json."""
-    from rthcp_core.trainer import evaluate
-    cached = run_dir / "final_policy.json"
-    if cached.exists():
-        return json.loads(cached.read_text())
-    checkpoint = sorted((run_dir / "checkpoints").glob("checkpoint_*.pt"))[-1]
-    report = evaluate(checkpoint, episodes, run_dir / "evaluation")
-    result = {k: v for k, v in report.items() if k != "per_episode"}
-    cached.write_text(json.dumps(result, default=str))
-    return result
-
-
 def run_study(seeds, delays, algorithms, steps, jobs, out: Path, eval_episodes: int,
               stop_return: float = 0.0) -> dict:
     """Runs every (algorithm, d, seed) that has no summary.json yet in ``out``, then reports."""
@@ -78,72 +65,27 @@ def run_study(seeds, delays, algorithms, steps, jobs, out: Path, eval_episodes: 
                 running.remove(item)
                 print(f"[{time.perf_counter() - t0:7.0f} s] finished {key} rc={proc.returncode}"
                       f" in {time.perf_counter() - started:.0f} s", flush=True)
-    runs = []
+    finished, failed = [], []
     for algorithm in algorithms:
         for delay in _delays(algorithm, delays):
             for seed in seeds:
                 run_dir = _run_dir(out, algorithm, delay, seed)
-                summary_path = run_dir / "summary.json"
-                if not summary_path.exists():
-                    runs.append({"algorithm": algorithm, "delay_arg": delay, "seed": seed,
-                                 "error": (run_dir / "train.log").read_text()[-2000:]})
+                if not (run_dir / "summary.json").exists():
+                    failed.append({"algorithm": algorithm, "delay_arg": delay, "seed": seed,
+                                   "error": (run_dir / "train.log").read_text()[-2000:]})
                     continue
-                summary = json.loads(summary_path.read_text())
-                summary["delay_arg"] = delay
-                stopped = summary["steps"] < steps
-                summary["stopped_at_threshold"] = stopped
-                summary["final_policy"] = None if stopped else _evaluate(run_dir, eval_episodes)
-                runs.append(summary)
+                run = compare.load_run(run_dir)
+                # a run stopped at --stop-return has no final policy to judge
+                if run.summary["steps"] >= steps:
+                    (run,) = compare.evaluate_missing([run], eval_episodes)
+                finished.append(run)
     result = {"date": time.strftime("%Y-%m-%d %H:%M"), "machine": _machine(),
-              "steps": steps, "runs": runs, "groups": _groups(runs)}
+              "steps": steps, "failed": failed}
+    if finished:
+        result.update(compare.compare(finished))
+        compare.plot(finished, result, out / "learning_curves.png")
     (out / "results.json").write_text(json.dumps(result, indent=2, default=str))
-    _plot(out, runs)
     return result
-
-
-def _groups(runs: list[dict]) -> list[dict]:
-    groups = {}
-    for run in runs:
-        if "error" in run:
-            continue
-        groups.setdefault((run["algorithm"], run["delay_arg"]), []).append(run)
-    rows = []
-    for (algorithm, delay), members in sorted(groups.items()):
-        to_300 = [r["steps_to_threshold"] if r["steps_to_threshold"] is not None else math.inf
-                  for r in members]
-        policy = [r["final_policy"] for r in members if r["final_policy"] is not None]
-        rows.append({
-            "algorithm": algorithm, "delay_arg": delay,
-            "delay_steps": sorted({r["delay_steps"] for r in members}),
-            "seeds": len(members),
-            "median_steps_to_300": statistics.median(to_300),
-            "steps_to_300": to_300,
-            "median_best_eval_return": statistics.median(r["best_eval_return"] for r in members),
-            "median_final_eval_return": statistics.median(r["final_eval_return"]
-                                                          for r in members),
-            "median_wall_s": statistics.median(r["wall_s"] for r in members),
-            "swing_up_time_s": [p["swing_up_time_s"]["mean"] for p in policy],
-            "rotor_deviation_max_rad": [p["rotor_deviation_max_rad"]["mean"] for p in policy],
-            "rotor_deviation_mean_rad": [p["rotor_deviation_mean_rad"]["mean"] for p in policy],
-            "final_policy_return": [p["return"]["mean"] for p in policy],
-        })
-    return rows
-
-
-def _plot(out: Path, runs: list[dict]) -> None:
-    import csv
-    from rthcp_core.plots import learning_curve
-    series = {}
-    for run in runs:
-        if "error" in run:
-            continue
-        path = _run_dir(out, run["algorithm"], run["delay_arg"], run["seed"]) / "eval.csv"
-        with path.open() as fh:
-            rows = [{k: float(v) for k, v in row.items()} for row in csv.DictReader(fh)]
-        series[f"{run['algorithm']} d={run['delay_steps']} seed {run['seed']}"] = rows
-    if series:
-        first, *rest = series.items()
-        learning_curve(first[1], out / "learning_curves.png", first[0], 300.0, dict(rest))
 
 
 def _machine() -> str:
@@ -162,20 +104,11 @@ def _machine() -> str:
 def _print(result: dict) -> None:
     print(f"\nlearning benchmark ({result['date']}, {result['machine']}), "
           f"{result['steps']} steps per run")
-    print(f"{'algorithm':>9} {'d':>5} {'seeds':>5} {'median steps->300':>18} "
-          f"{'steps->300 per seed':>24} {'best eval':>9} {'swing-up s':>18} {'rotor max rad':>18}"
-          f" {'wall s':>7}")
-    for g in result["groups"]:
-        print(f"{g['algorithm']:>9} {str(g['delay_steps']):>5} {g['seeds']:>5} "
-              f"{g['median_steps_to_300']:>18} {str(g['steps_to_300']):>24} "
-              f"{g['median_best_eval_return']:9.1f} "
-              f"{str([round(x, 2) for x in g['swing_up_time_s']]):>18} "
-              f"{str([round(x, 2) for x in g['rotor_deviation_max_rad']]):>18} "
-              f"{g['median_wall_s']:7.0f}")
-    for run in result["runs"]:
-        if "error" in run:
-            print(f"FAILED {run['algorithm']} d={run['delay_arg']} seed {run['seed']}:\n"
-                  f"{run['error']}")
+    if "groups" in result:
+        print(compare.format_table(result))
+    for run in result["failed"]:
+        print(f"FAILED {run['algorithm']} d={run['delay_arg']} seed {run['seed']}:\n"
+              f"{run['error']}")
 
 
 def test_learning_benchmark(tmp_path):
@@ -184,7 +117,7 @@ def test_learning_benchmark(tmp_path):
     result = run_study(seeds, [0], ["rthcp", "td3"], steps, jobs=2, out=tmp_path,
                        eval_episodes=10)
     _print(result)
-    assert all("error" not in run for run in result["runs"])
+    assert not result["failed"]
 
 
 def main(argv=None) -> int:
@@ -207,5 +140,4 @@ def main(argv=None) -> int:
 
 
 if __name__ == "__main__":
-    sys.path.insert(0, str(ROOT))
     sys.exit(main())
