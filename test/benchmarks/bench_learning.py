@@ -4,7 +4,7 @@ Full study (the issue's target: 3 seeds, d = calibrated and d = 2, all unmodeled
 
     .venv/bin/python test/benchmarks/bench_learning.py --seeds 0 1 2 --delays 0 2
 
-Each run is a separate `rthcp train` process with one torch thread; ``--jobs`` run side by
+Each run is a separate `rthcp train` process with one torch thread; ``--jobs`` run
 side by side. Prints the `rthcp compare` table of the runs and writes ``results.json`` and a
 combined learning-curve PNG into ``--out``. Under pytest (``make bench``) a single seed of
 each algorithm runs; set RTHCP_BENCH_SEEDS="0 1 2" for more.
