@@ -29,6 +29,9 @@ from rthcp_core.validation import InvalidInput
 #: spans, and the thread count changes the speed, not what is learned
 NOT_A_VARIANT = ("seed", "torch_threads")
 
+#: shown for a final-policy figure that some evaluation episode has no value of
+PARTIAL = "not all"
+
 #: final-policy figures reported per seed, as the evaluation names them
 POLICY_FIGURES = ("return", "swing_up_time_s", "rotor_deviation_mean_rad",
                   "rotor_deviation_max_rad", "upright_fraction")
@@ -153,8 +156,14 @@ def _label(run: Run, fields: list[str]) -> str:
 
 
 def _policy(run: Run, figure: str) -> float | None:
+    """The figure's mean over the evaluation episodes; inf where some episode has none (it
+    never swung up: strict JSON stores that mean as null beside a finite_fraction)."""
     value = (run.evaluation or {}).get(figure)
-    return value.get("mean") if isinstance(value, dict) else None
+    if not isinstance(value, dict):
+        return None
+    if value.get("mean") is None and "finite_fraction" in value:
+        return math.inf
+    return value.get("mean")
 
 
 def compare(runs: list[Run], threshold: float | None = None) -> dict[str, Any]:
@@ -162,6 +171,11 @@ def compare(runs: list[Run], threshold: float | None = None) -> dict[str, Any]:
     ``task.success_return`` (300 unless a config changed it)."""
     if not runs:
         raise InvalidInput("compare: no runs given")
+    paths = [run.path.resolve() for run in runs]
+    twice = sorted({str(run.path) for run, path in zip(runs, paths) if paths.count(path) > 1})
+    if twice:
+        raise InvalidInput(f"compare: run(s) {twice} given more than once (a seed counted "
+                           "twice would move its group's median)")
     fields = variant_fields(runs)
     groups: dict[str, list[Run]] = {}
     for run in runs:
@@ -201,11 +215,11 @@ def compare(runs: list[Run], threshold: float | None = None) -> dict[str, Any]:
     return {"variant_fields": fields, "groups": rows}
 
 
-def _number(value: Any, digits: int) -> str:
+def _number(value: Any, digits: int, inf: str = "never") -> str:
     if value is None:
         return "-"
     if isinstance(value, float) and math.isinf(value):
-        return "never"
+        return inf
     return f"{value:.{digits}f}" if isinstance(value, float) else str(value)
 
 
@@ -220,8 +234,8 @@ def format_table(result: dict[str, Any]) -> str:
             evaluated = sum(v is not None for v in group["policy_return"])
             lines.append(f"  final policy, median of {evaluated} evaluated: return "
                          f"{_number(group['median_policy_return'], 1)}, swing-up "
-                         f"{_number(group['median_policy_swing_up_time_s'], 2)} s, rotor mean "
-                         f"{_number(group['median_policy_rotor_deviation_mean_rad'], 2)} rad")
+                         f"{_number(group['median_policy_swing_up_time_s'], 2, PARTIAL)} s, rotor mean "
+                         f"{_number(group['median_policy_rotor_deviation_mean_rad'], 2, PARTIAL)} rad")
         lines.append(f"  {'seed':>6} {'steps':>7} {'reached':>7} {'best':>6} {'final':>6}"
                      f" | {'policy':>6} {'swing-up s':>10} {'rotor mean':>10}"
                      f" {'rotor max':>9} {'upright':>7}  evaluated")
@@ -236,10 +250,13 @@ def format_table(result: dict[str, Any]) -> str:
                 f"{_number(group['best_eval_return'][i], 1):>6} "
                 f"{_number(group['final_eval_return'][i], 1):>6} | "
                 f"{_number(group['policy_return'][i], 1):>6} "
-                f"{_number(group['policy_swing_up_time_s'][i], 2):>10} "
-                f"{_number(group['policy_rotor_deviation_mean_rad'][i], 2):>10} "
-                f"{_number(group['policy_rotor_deviation_max_rad'][i], 2):>9} "
-                f"{_number(group['policy_upright_fraction'][i], 2):>7}  {note}")
+                f"{_number(group['policy_swing_up_time_s'][i], 2, PARTIAL):>10} "
+                f"{_number(group['policy_rotor_deviation_mean_rad'][i], 2, PARTIAL):>10} "
+                f"{_number(group['policy_rotor_deviation_max_rad'][i], 2, PARTIAL):>9} "
+                f"{_number(group['policy_upright_fraction'][i], 2, PARTIAL):>7}  {note}")
+    if PARTIAL in "\n".join(lines):
+        lines.append(f"{PARTIAL}: some evaluation episode never swung up, so the figure has "
+                     "no mean (evaluation.json gives the share that did, finite_fraction)")
     if result["variant_fields"]:
         lines.append("groups differ in: " + ", ".join(result["variant_fields"]))
     return "\n".join(lines)

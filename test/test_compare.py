@@ -85,6 +85,24 @@ def test_an_evaluation_of_an_older_checkpoint_is_flagged_stale(tmp_path):
     assert table.count("STALE") == 1
 
 
+def test_a_policy_that_did_not_always_swing_up_is_shown_so_not_as_unevaluated(tmp_path):
+    path = _fake_run(tmp_path / "a", [100, 400], evaluated=20000)
+    report = json.loads((path / "evaluation" / "evaluation.json").read_text())
+    report["swing_up_time_s"] = {"mean": None, "std": None, "finite_fraction": 0.7}
+    (path / "evaluation" / "evaluation.json").write_text(json.dumps(report))
+    result = compare.compare([compare.load_run(path)])
+    assert result["groups"][0]["policy_swing_up_time_s"] == [math.inf]
+    table = compare.format_table(result)
+    assert f"swing-up {compare.PARTIAL} s" in table
+    assert "never swung up" in table
+
+
+def test_a_run_given_twice_is_refused(tmp_path):
+    run = compare.load_run(_fake_run(tmp_path / "a", [100, 400]))
+    with pytest.raises(InvalidInput, match="given more than once"):
+        compare.compare([run, compare.load_run(tmp_path / "a" / ".." / "a")])
+
+
 def test_evaluate_missing_evaluates_only_missing_and_stale_runs(tmp_path, monkeypatch):
     calls = []
 
