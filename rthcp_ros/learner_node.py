@@ -6,7 +6,8 @@ from each, and cuts transitions with rthcp_core.transitions.TransitionBuilder (n
 reset). Each new transition is followed by ``Learner.after_step`` (TD3 on real data), each
 finished episode by ``Learner.between_episodes`` (model refit, imagination). New weights
 are written atomically (rthcp_core.checkpoint) and announced on /rthcp/checkpoint as JSON
-{path, version, step}. A truncated or corrupt split is skipped with a warning naming it,
+{path, version, step}, at most one per ``announce_period_s``, also between the splits of a
+backlog. A truncated or corrupt split is skipped with a warning naming it,
 except the one a crashed recorder left (unlisted, untouched for ``stale_split_s`` and not
 locked by a live writer, bag.list_splits): its complete chunks are learned from, the episode
 it leaves open closed truncated (TransitionBuilder.close_open), and the recovery logged and
@@ -174,6 +175,9 @@ class LearnerNode(Node):
                     + (f" [{warning}]" if warning else ""))
             for episode in episodes:
                 self._learn_episode(episode, update=not replaying)
+            # behind the stream, one scan holds minutes of learning: the planner gets the
+            # weights as they come (announce_period_s apart), not when the backlog is gone
+            self._maybe_checkpoint(force=False)
         self.splits_behind = 0
         return bool(splits)
 

@@ -27,3 +27,32 @@ def test_a_checkpoint_of_another_run_config_is_refused_naming_the_file_and_field
     with pytest.raises(ConfigError, match=r"checkpoint_00001000\.pt cannot be resumed.*"
                                           r"algorithm = 'td3' there, 'rthcp' here"):
         LearnerNode._resume(node)
+
+
+def test_a_backlog_of_splits_is_checkpointed_as_it_is_learned_not_at_its_end(tmp_path,
+                                                                                 monkeypatch):
+    """Behind the live stream one scan finds many splits, minutes of learning (the tenth
+    session's demo: 21 at most, checkpoints 4 min apart): the planner must get the weights
+    between them (throttled by announce_period_s inside _maybe_checkpoint), not after all."""
+    import threading
+
+    from rthcp_ros import learner_node
+
+    monkeypatch.setattr(learner_node, "read_split_safely", lambda *a, **k: ([], None))
+    splits = [tmp_path / f"split_{i}.mcap" for i in range(3)]
+    learner = SimpleNamespace(stats=SimpleNamespace(version=0))
+    checkpointed = []
+
+    def learn(episode, update):
+        learner.stats.version += 1
+
+    node = SimpleNamespace(
+        scanner=SimpleNamespace(new_splits=lambda processed: [(s, False) for s in splits]),
+        processed=set(), learned=set(), replay_only=set(), splits_behind=0,
+        splits_behind_max=0, _stop=threading.Event(), learner=learner,
+        builder=SimpleNamespace(pop_finished=lambda: ["an episode"]),
+        _ingest=lambda messages: 0, _learn_episode=learn,
+        _maybe_checkpoint=lambda force: checkpointed.append((learner.stats.version, force)))
+    assert LearnerNode._poll_once(node) is True
+    assert checkpointed == [(1, False), (2, False), (3, False)]
+    assert node.splits_behind == 0 and node.splits_behind_max == 3
