@@ -95,9 +95,12 @@ def test_learner_skips_a_damaged_split_recovers_a_crash_left_one_and_resumes(gra
     assert str(damaged) in log and "WARN" in log
     assert f"{cut}: left unfinished by a recorder that died; recovered {len(kept)} messages, " \
         f"{recovered} transitions (1 episodes cut short)" in log, log[-3000:]
+    # checkpoints come between splits too (announce_period_s apart): wait for the one that
+    # holds everything learned, so that the restart below has nothing left to learn
     assert probe.wait_for(lambda: probe.diag("learner", "real_transitions") == expected
                           and probe.diag("learner", "td3_updates", 0) > 0
-                          and probe.diag("learner", "checkpoint_version", -1) > 0, 90, graph)
+                          and probe.diag("learner", "checkpoint_version", -1)
+                          == probe.diag("learner", "version", -2) > 0, 90, graph)
     assert probe.wait_for(lambda: probe.announcements, 10)
     announced = probe.announcements[-1]
     assert Path(announced["path"]).is_file() and announced["version"] > 0
