@@ -198,6 +198,8 @@ def compare(runs: list[Run], threshold: float | None = None) -> dict[str, Any]:
             # make a group that mostly fails look as fast as its one lucky seed
             "median_steps_to_threshold": statistics.median(
                 math.inf if s is None else s for s in to_threshold),
+            # the d planned with: a calibrated run (delay_steps 0) chose it at its start
+            "delay_steps": [r.summary.get("delay_steps") for r in members],
             "steps": [r.summary.get("steps") for r in members],
             "best_eval_return": best,
             "final_eval_return": [r.curve[-1]["eval_return_mean"] if r.curve else math.nan
@@ -232,11 +234,12 @@ def format_table(result: dict[str, Any]) -> str:
                      f"return {'/'.join(f'{t:g}' for t in group['threshold'])}: {median}")
         if group["median_policy_return"] is not None:
             evaluated = sum(v is not None for v in group["policy_return"])
+            swing_up = _number(group["median_policy_swing_up_time_s"], 2, PARTIAL)
+            rotor = _number(group["median_policy_rotor_deviation_mean_rad"], 2, PARTIAL)
             lines.append(f"  final policy, median of {evaluated} evaluated: return "
                          f"{_number(group['median_policy_return'], 1)}, swing-up "
-                         f"{_number(group['median_policy_swing_up_time_s'], 2, PARTIAL)} s, rotor mean "
-                         f"{_number(group['median_policy_rotor_deviation_mean_rad'], 2, PARTIAL)} rad")
-        lines.append(f"  {'seed':>6} {'steps':>7} {'reached':>7} {'best':>6} {'final':>6}"
+                         f"{swing_up} s, rotor mean {rotor} rad")
+        lines.append(f"  {'seed':>6} {'d':>2} {'steps':>7} {'reached':>7} {'best':>6} {'final':>6}"
                      f" | {'policy':>6} {'swing-up s':>10} {'rotor mean':>10}"
                      f" {'rotor max':>9} {'upright':>7}  evaluated")
         for i, seed in enumerate(group["seeds"]):
@@ -245,7 +248,8 @@ def format_table(result: dict[str, Any]) -> str:
             note = "-" if checkpoint is None else checkpoint + (
                 "" if group["evaluation_is_current"][i] else " (STALE: newer checkpoints)")
             lines.append(
-                f"  {seed!s:>6} {_number(group['steps'][i], 0):>7} "
+                f"  {seed!s:>6} {_number(group['delay_steps'][i], 0):>2} "
+                f"{_number(group['steps'][i], 0):>7} "
                 f"{'never' if to_thr is None else to_thr:>7} "
                 f"{_number(group['best_eval_return'][i], 1):>6} "
                 f"{_number(group['final_eval_return'][i], 1):>6} | "

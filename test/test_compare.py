@@ -22,7 +22,8 @@ def _fake_run(path, returns, seed=0, algorithm="rthcp", delay_steps=2, checkpoin
                                  delay_steps=delay_steps)
     (path / "config.yaml").write_text(yaml.safe_dump(to_dict(config)))
     (path / "summary.json").write_text(json.dumps({"steps": every * (len(returns) - 1),
-                                                   "wall_s": 60.0}))
+                                                   "wall_s": 60.0,
+                                                   "delay_steps": delay_steps}))
     with (path / "eval.csv").open("w", newline="") as fh:
         writer = csv.writer(fh)
         writer.writerow(["step", "eval_return_mean", "eval_return_std"])
@@ -64,6 +65,7 @@ def test_groups_span_seeds_and_a_seed_that_never_got_there_counts_as_never(tmp_p
     assert td3["median_steps_to_threshold"] == math.inf
     assert td3["best_eval_return"] == [310.0, 90.0, 70.0]
     assert td3["final_eval_return"] == [90.0, 90.0, 70.0]
+    assert rthcp["delay_steps"] == [2, 2, 2] and td3["delay_steps"] == [1, 1, 1]
     assert compare.compare(runs, threshold=200.0)["groups"][0]["steps_to_threshold"] == \
         [2500, 2500, 2500]
     table = compare.format_table(result)
