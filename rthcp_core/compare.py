@@ -11,7 +11,6 @@ final-policy figures (paper Table II) from ``<run>/evaluation/evaluation.json``,
 """
 from __future__ import annotations
 
-import csv
 import json
 import math
 import statistics
@@ -21,6 +20,7 @@ from typing import Any
 
 import yaml
 
+from rthcp_core import trainer
 from rthcp_core.checkpoint import list_checkpoints
 from rthcp_core.schedule import flat_config
 from rthcp_core.validation import InvalidInput
@@ -44,7 +44,7 @@ class Run:
     path: Path
     config: dict[str, Any]            # the saved config.yaml, flattened ("task.period_s")
     summary: dict[str, Any]           # summary.json
-    curve: list[dict[str, float]]     # eval.csv: one row per evaluation
+    curve: list[dict[str, float]]     # eval.csv (trainer.read_eval_rows): one row per evaluation
     latest_checkpoint: Path | None
     evaluation: dict[str, Any] | None  # <run>/evaluation/evaluation.json, per_episode dropped
 
@@ -79,25 +79,6 @@ def _read_json(path: Path) -> dict[str, Any]:
     return data
 
 
-def _read_curve(path: Path) -> list[dict[str, float]]:
-    try:
-        with path.open(newline="", encoding="utf-8") as fh:
-            rows = list(csv.DictReader(fh))
-    except (OSError, UnicodeDecodeError, csv.Error) as err:
-        raise InvalidInput(f"{path}: cannot be read ({err})") from None
-    curve = []
-    for number, row in enumerate(rows, start=2):        # line 1 is the header
-        try:
-            curve.append({"step": float(row["step"]),
-                          "eval_return_mean": float(row["eval_return_mean"]),
-                          "eval_return_std": float(row["eval_return_std"])})
-        except (KeyError, TypeError, ValueError):
-            raise InvalidInput(f"{path} line {number}: {dict(row)!r} lacks a numeric step, "
-                               "eval_return_mean or eval_return_std (not an eval.csv of "
-                               "rthcp train?)") from None
-    return curve
-
-
 def load_run(path: str | Path) -> Run:
     """A run directory; InvalidInput naming the file when it is not a finished run's."""
     path = Path(path)
@@ -124,7 +105,7 @@ def load_run(path: str | Path) -> Run:
     checkpoints = list_checkpoints(path / "checkpoints") if (path / "checkpoints").is_dir() \
         else []
     return Run(path=path, config=flat_config(saved), summary=_read_json(path / "summary.json"),
-               curve=_read_curve(path / "eval.csv"),
+               curve=trainer.read_eval_rows(path / "eval.csv"),
                latest_checkpoint=checkpoints[-1][1] if checkpoints else None,
                evaluation=evaluation)
 
@@ -132,11 +113,10 @@ def load_run(path: str | Path) -> Run:
 def evaluate_missing(runs: list[Run], episodes: int) -> list[Run]:
     """The runs, each with an evaluation of its newest checkpoint (made where missing or
     stale, in ``<run>/evaluation``, as ``rthcp evaluate`` would)."""
-    from rthcp_core.trainer import evaluate
     done = []
     for run in runs:
         if not run.evaluation_is_current and run.latest_checkpoint is not None:
-            evaluate(run.latest_checkpoint, episodes, run.path / "evaluation")
+            trainer.evaluate(run.latest_checkpoint, episodes, run.path / "evaluation")
             run = load_run(run.path)
         done.append(run)
     return done

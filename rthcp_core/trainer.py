@@ -30,6 +30,7 @@ from rthcp_core.runner import DelayMDPRunner, empirical_inference_time
 from rthcp_core.schedule import Learner, config_differences
 from rthcp_core.task import episode_seed
 from rthcp_core.twin import make_env
+from rthcp_core.validation import InvalidInput
 
 log = logging.getLogger(__name__)
 
@@ -137,7 +138,7 @@ def train(config: RunConfig, output_dir: str | Path, progress: bool = True,
         # the clocks go on from the checkpoint's: wall_s and cpu_s cover the whole run
         elapsed_wall_s, elapsed_cpu_s = meta.get("wall_s", 0.0), meta.get("cpu_s", 0.0)
         # rows after the checkpoint evaluated a trajectory the resumed run does not repeat
-        rows = [row for row in _read_rows(out / "eval.csv") if row["step"] <= step]
+        rows = [row for row in read_eval_rows(out / "eval.csv") if row["step"] <= step]
         log.info("resumed from %s at step %d", ckpt, step)
         config = with_trained_delay(config, meta)
     (out / "config.yaml").write_text(yaml.safe_dump(to_dict(config), sort_keys=False))
@@ -339,10 +340,29 @@ def _write_rows(path: Path, rows: list[dict]) -> None:
     tmp.replace(path)
 
 
-def _read_rows(path: Path) -> list[dict]:
+#: eval.csv columns that count things (written as integers)
+_COUNT_FIELDS = ("step", "episodes", "gaps", "late_plans", "delay_steps")
+
+
+def read_eval_rows(path: Path) -> list[dict]:
+    """A run's eval.csv as rows of numbers ([] when there is none yet); InvalidInput naming
+    the line that is not (a hand-edited or foreign file)."""
     if not path.exists():
         return []
-    with path.open() as fh:
-        return [{k: (float(v) if k not in ("step", "episodes", "gaps", "late_plans",
-                                             "delay_steps") else int(float(v)))
-                 for k, v in row.items()} for row in csv.DictReader(fh)]
+    try:
+        with path.open(newline="", encoding="utf-8") as fh:
+            rows = list(csv.DictReader(fh))
+    except (OSError, UnicodeDecodeError, csv.Error) as err:
+        raise InvalidInput(f"{path}: cannot be read ({err})") from None
+    numbers = []
+    for line, row in enumerate(rows, start=2):           # line 1 is the header
+        if "step" not in row or "eval_return_mean" not in row:
+            raise InvalidInput(f"{path}: no step or eval_return_mean column (columns "
+                               f"{sorted(map(str, row))}): not an eval.csv of rthcp train")
+        try:
+            numbers.append({k: int(float(v)) if k in _COUNT_FIELDS else float(v)
+                            for k, v in row.items()})
+        except (TypeError, ValueError):
+            raise InvalidInput(f"{path} line {line}: {dict(row)!r} is not all numbers "
+                               "(not an eval.csv of rthcp train?)") from None
+    return numbers
