@@ -351,14 +351,16 @@ def read_eval_rows(path: Path) -> list[dict]:
         return []
     try:
         with path.open(newline="", encoding="utf-8") as fh:
-            rows = list(csv.DictReader(fh))
+            reader = csv.DictReader(fh)
+            rows = list(reader)
     except (OSError, UnicodeDecodeError, csv.Error) as err:
         raise InvalidInput(f"{path}: cannot be read ({err})") from None
+    columns = reader.fieldnames or []
+    if rows and not {"step", "eval_return_mean"} <= set(columns):
+        raise InvalidInput(f"{path}: no step or eval_return_mean column (columns {columns}): "
+                           "not an eval.csv of rthcp train")
     numbers = []
     for line, row in enumerate(rows, start=2):           # line 1 is the header
-        if "step" not in row or "eval_return_mean" not in row:
-            raise InvalidInput(f"{path}: no step or eval_return_mean column (columns "
-                               f"{sorted(map(str, row))}): not an eval.csv of rthcp train")
         try:
             numbers.append({k: int(float(v)) if k in _COUNT_FIELDS else float(v)
                             for k, v in row.items()})

@@ -134,6 +134,10 @@ def test_what_is_not_a_finished_run_is_refused_naming_the_file(tmp_path):
     (run / "eval.csv").write_text("step,eval_return_mean,eval_return_std\n0,100,1\n2500,oops,1\n")
     with pytest.raises(InvalidInput, match="eval.csv line 3"):
         compare.load_run(run)
+    (run / "eval.csv").write_text("when,score\n0,100\n")
+    with pytest.raises(InvalidInput, match=r"no step or eval_return_mean column \(columns "
+                                           r"\['when', 'score'\]\)"):
+        compare.load_run(run)
     run = _fake_run(tmp_path / "bad_json", [100, 200])
     (run / "summary.json").write_text("{truncated")
     with pytest.raises(InvalidInput, match="summary.json: not valid JSON"):
