@@ -1,8 +1,8 @@
 """Dynamics models the planner rolls forward: the analytic prior plus a learned residual
 ("hybrid", RT-HCP's physics-informed model) or a plain MLP ("mlp", the data-driven baseline).
 
-Both share one interface, ``step(state[B, 4], action[B]) -> next_state[B, 4]``, and one
-structure: ``next = base(state, voltage) + net(inputs) * output_scale``, where ``base`` is the
+Both share one interface, ``step(state[B, 4], action[B]) -> next_state[B, 4]`` (the planner
+passes columns, [4, n] with ``dim=0``), and one structure: ``next = base(state, voltage) + net(inputs) * output_scale``, where ``base`` is the
 prior (hybrid) or the identity (mlp). The network sees angle-wrapped, fixed-scale inputs
 (``task.features`` plus the action) so it is periodic in the angles like the physics, and so a
 model fitted on early data (pendulum hanging) is not fed inputs blown up by a data-fitted
@@ -69,24 +69,39 @@ class DynamicsModel(nn.Module):
                         STATE_DIM)
         self.register_buffer("output_scale", torch.ones(STATE_DIM))
 
-    def base(self, state: Tensor, voltage_v: Tensor) -> Tensor:
+    def base(self, state: Tensor, voltage_v: Tensor, dim: int = -1) -> Tensor:
         raise NotImplementedError
 
-    def network_output(self, state: Tensor, action: Tensor) -> Tensor:
-        """The network's normalised correction; ``action`` (...,) already clamped."""
-        return self.net(torch.cat((features(state), action.unsqueeze(-1)), dim=-1))
+    def network_output(self, state: Tensor, action: Tensor, dim: int = -1) -> Tensor:
+        """The network's normalised correction; ``action`` already clamped.
 
-    def step(self, state: Tensor, action: Tensor) -> Tensor:
+        ``dim=-1``: rows, state (..., 4) -> (..., 4). ``dim=0``: columns, state [4, n] ->
+        [4, n], the same network evaluated as W x + b on column inputs (the planner's
+        layout, see ``step``).
+        """
+        inputs = torch.cat((features(state, dim), action.unsqueeze(dim)), dim=dim)
+        if dim == -1:
+            return self.net(inputs)
+        for layer in self.net:
+            inputs = (torch.addmm(layer.bias.unsqueeze(1), layer.weight, inputs)
+                      if isinstance(layer, nn.Linear) else layer(inputs))
+        return inputs
+
+    def step(self, state: Tensor, action: Tensor, dim: int = -1) -> Tensor:
         """Predict the state one control period ahead; float32 state (..., 4), action (...,).
 
+        ``dim=0`` takes and returns states as columns [4, n] (action [n]): the planner's
+        layout, in which each component is contiguous, so the compiled planner vectorises
+        the prior and the features (rows interleave them: scalar loops, 3x slower).
         No input checks here: this is the planner's inner loop. Inputs are guarded where they
         enter the system (fit data, the ROS bridge, the twin).
         """
-        if action.dim() == state.dim():
+        if dim == -1 and action.dim() == state.dim():
             action = action[..., 0]
         action = action.clamp(-1.0, 1.0)    # the motor saturates; so does the twin
-        return (self.base(state, self.max_voltage_v * action)
-                + self.network_output(state, action) * self.output_scale)
+        scale = self.output_scale if dim == -1 else self.output_scale.unsqueeze(1)
+        return (self.base(state, self.max_voltage_v * action, dim)
+                + self.network_output(state, action, dim) * scale)
 
     forward = step
 
@@ -101,15 +116,15 @@ class HybridModel(DynamicsModel):
         # folded once (float32 0-dim tensors): the planner calls ``step`` 17 times a plan
         self.coefficients = coefficients(params, torch.zeros(()))
 
-    def base(self, state: Tensor, voltage_v: Tensor) -> Tensor:
+    def base(self, state: Tensor, voltage_v: Tensor, dim: int = -1) -> Tensor:
         return prior_step(state, voltage_v, self.coefficients, self.period_s,
-                          self.prior_substeps)
+                          self.prior_substeps, dim)
 
 
 class MLPModel(DynamicsModel):
     """Data-driven baseline: an MLP predicts the state change, no physics."""
 
-    def base(self, state: Tensor, voltage_v: Tensor) -> Tensor:
+    def base(self, state: Tensor, voltage_v: Tensor, dim: int = -1) -> Tensor:
         return state
 
 

@@ -124,14 +124,18 @@ def rk4_step(accel, theta, alpha, theta_dot, alpha_dot, h: float):
 
 
 def prior_step(state: torch.Tensor, voltage_v: torch.Tensor, p: FurutaParams | Coefficients,
-               period_s: float, substeps: int = 1) -> torch.Tensor:
+               period_s: float, substeps: int = 1, dim: int = -1) -> torch.Tensor:
     """The analytic prior: the frictionless model, RK4 over one control period.
 
-    ``state`` is (..., 4) and ``voltage_v`` (...,) or (..., 1); returns the next state (..., 4).
-    The voltage is held for the period (zero-order hold, as the motor driver does), so its
-    torque is computed once and only the back-EMF term follows theta_dot through the stages.
+    ``state`` holds its 4 components along ``dim``: (..., 4) by default, [4, n] with
+    ``dim=0`` (the planner's layout: each component contiguous, which lets the compiled
+    planner vectorise these element-wise operations). ``voltage_v`` has the state's shape
+    without ``dim`` ((..., 1) is accepted for (..., 4)); the next state comes back in the
+    state's layout. The voltage is held for the period (zero-order hold, as the motor driver
+    does), so its torque is computed once and only the back-EMF term follows theta_dot
+    through the stages.
     """
-    if voltage_v.dim() == state.dim():
+    if dim == -1 and voltage_v.dim() == state.dim():
         voltage_v = voltage_v[..., 0]
     c = coefficients(p, state)
     volt_torque_nm = c.volt_torque * voltage_v
@@ -140,11 +144,11 @@ def prior_step(state: torch.Tensor, voltage_v: torch.Tensor, p: FurutaParams | C
         return accelerations(alpha, theta_dot, alpha_dot,
                              volt_torque_nm - c.emf_torque * theta_dot, 0.0, c)
 
-    components = state.unbind(-1)
+    components = state.unbind(dim)
     h = period_s / substeps
     for _ in range(substeps):
         components = rk4_step(accel, *components, h)
-    return torch.stack(components, dim=-1)
+    return torch.stack(components, dim=dim)
 
 
 def mechanical_energy(state, p: FurutaParams):

@@ -53,8 +53,9 @@ log = logging.getLogger(__name__)
 
 
 class DynamicsModel(Protocol):
-    def step(self, state: torch.Tensor, action: torch.Tensor) -> torch.Tensor:
-        """state [B, 4], normalised action [B] -> next state [B, 4]."""
+    def step(self, state: torch.Tensor, action: torch.Tensor, dim: int = -1) -> torch.Tensor:
+        """state [4, n] with ``dim=0`` (as the planner calls it), normalised action [n] ->
+        next state [4, n]."""
 
 
 Actor = Callable[[torch.Tensor], torch.Tensor]                  # features [B, 6] -> [B, 1]
@@ -95,14 +96,15 @@ def _autocast(nets: _Nets):
 
 
 def _policy(nets: _Nets, states: torch.Tensor) -> torch.Tensor:
+    """pi(s) [n] of states as columns [4, n] (the networks take rows: a transposed view)."""
     with _autocast(nets):
-        return nets.actor(task_fn.features(states)).reshape(-1).float()
+        return nets.actor(task_fn.features(states, 0).t()).reshape(-1).float()
 
 
 def _terminal_value(nets: _Nets, states: torch.Tensor) -> torch.Tensor:
-    """min(Q1, Q2)(s, pi(s)) [n]."""
+    """min(Q1, Q2)(s, pi(s)) [n] of states as columns [4, n]."""
     with _autocast(nets):
-        feats = task_fn.features(states)
+        feats = task_fn.features(states, 0).t()
         act = nets.actor(feats)
         q = torch.minimum(nets.critic1(feats, act), nets.critic2(feats, act))
     return q.reshape(-1).float()
@@ -110,10 +112,10 @@ def _terminal_value(nets: _Nets, states: torch.Tensor) -> torch.Tensor:
 
 def _score(next_states: torch.Tensor, actions: torch.Tensor, nets: _Nets,
            discounts: torch.Tensor, gamma_h: float, task: TaskConfig) -> torch.Tensor:
-    """G [n] of trajectories s_1..s_H [H, n, 4] under actions a_0..a_{H-1} [H, n]."""
-    rewards = task_fn.reward(next_states, actions)                      # r_t, [H, n]
+    """G [n] of trajectories s_1..s_H [H, 4, n] under actions a_0..a_{H-1} [H, n]."""
+    rewards = task_fn.reward(next_states, actions, dim=1)               # r_t, [H, n]
     # alive[t]: s_1..s_{t+1} all within the rotor limit
-    alive = task_fn.terminated(next_states, task).logical_not_().cumprod(0)
+    alive = task_fn.terminated(next_states, task, dim=1).logical_not_().cumprod(0)
     if rewards.shape[0] > 1:
         rewards[1:].mul_(alive[:-1])           # r_t is paid if s_1..s_t were in bounds
     returns = torch.addcmul(discounts @ rewards, alive[-1],
@@ -133,14 +135,14 @@ def _rollout_with_policy(start: torch.Tensor, cem_actions: torch.Tensor,
     Returns (actions [H, P], G [P]); pi's actions are chosen step by step as it goes.
     """
     horizon, n_pi = policy_noise.shape
-    state = start.expand(n_pi + cem_actions.shape[1], 4)
+    state = start.reshape(4, 1).expand(4, n_pi + cem_actions.shape[1])
     states, actions = [], []
     for t in range(horizon):
-        # at t = 0 every row is the start state: pi once, not n_pi times (0.08 vs 0.26 ms)
-        a_pi = (_policy(nets, start.reshape(1, 4) if t == 0 else state[:n_pi])
+        # at t = 0 every column is the start state: pi once, not n_pi times (0.08 vs 0.26 ms)
+        a_pi = (_policy(nets, start.reshape(4, 1) if t == 0 else state[:, :n_pi])
                 + policy_noise[t]).clamp_(-1.0, 1.0)
         action = torch.cat((a_pi, cem_actions[t]))
-        state = model.step(state, action)
+        state = model.step(state, action, 0)
         states.append(state)
         actions.append(action)
     actions_t = torch.stack(actions)
@@ -150,10 +152,10 @@ def _rollout_with_policy(start: torch.Tensor, cem_actions: torch.Tensor,
 def _rollout(start: torch.Tensor, actions: torch.Tensor, model: DynamicsModel, nets: _Nets,
              discounts: torch.Tensor, gamma_h: float, task: TaskConfig) -> torch.Tensor:
     """G [n] of open-loop sequences actions [H, n] from ``start``."""
-    state = start.expand(actions.shape[1], 4)
+    state = start.reshape(4, 1).expand(4, actions.shape[1])
     states = []
     for t in range(actions.shape[0]):
-        state = model.step(state, actions[t])
+        state = model.step(state, actions[t], 0)
         states.append(state)
     return _score(torch.stack(states), actions, nets, discounts, gamma_h, task)
 
@@ -161,9 +163,9 @@ def _rollout(start: torch.Tensor, actions: torch.Tensor, model: DynamicsModel, n
 def predict_start_state(state: torch.Tensor, pending_actions: torch.Tensor,
                         model: DynamicsModel) -> torch.Tensor:
     """d-step bookkeeping: s_{k+d} = the model rolled from s_k through the d pending actions."""
-    s = state.reshape(1, 4)
+    s = state.reshape(4, 1)
     for i in range(pending_actions.shape[0]):
-        s = model.step(s, pending_actions[i:i + 1])
+        s = model.step(s, pending_actions[i:i + 1], 0)
     return s.reshape(4)
 
 
@@ -172,14 +174,13 @@ def shifted_mean(previous_mean: Any, shift: int, horizon: int) -> torch.Tensor:
 
     The tail the previous plan did not cover starts at 0 (no preference).
     """
-    mean = torch.zeros(horizon)
-    if previous_mean is None:
-        return mean
-    prev = torch.as_tensor(np.asarray(previous_mean), dtype=torch.float32).reshape(-1)
-    keep = min(prev.shape[0] - shift, horizon)
-    if keep > 0:
-        mean[:keep] = prev[shift:shift + keep]
-    return mean
+    mean = np.zeros(horizon, dtype=np.float32)
+    if previous_mean is not None:
+        prev = np.asarray(previous_mean, dtype=np.float32).reshape(-1)
+        keep = min(prev.shape[0] - shift, horizon)
+        if keep > 0:
+            mean[:keep] = prev[shift:shift + keep]
+    return torch.from_numpy(mean)
 
 
 def _cem(state: torch.Tensor, pending: torch.Tensor, mean: torch.Tensor, noise: torch.Tensor,
@@ -232,19 +233,29 @@ def _cem(state: torch.Tensor, pending: torch.Tensor, mean: torch.Tensor, noise: 
     return best_sequence, start, mean, best_return, elite_returns.mean()
 
 
-def _checked(name: str, value: Any, shape: tuple[int, ...] | None) -> np.ndarray:
+def _decide(*args: Any) -> torch.Tensor:
+    """``_cem`` with its outputs in one vector [H | 4 | H | best G, elite G]: the kernel a
+    planner runs. The Python around a plan runs on caches the networks have just flushed
+    (each numpy / torch call there cost 10 to 70 us instead of 1 to 5), so what it does
+    with the result is kept to one conversion."""
+    best, start, mean, best_return, elite_return = _cem(*args)
+    return torch.cat((best, start, mean, torch.stack((best_return, elite_return))))
+
+
+def _checked(name: str, value: Any, size: int | None) -> np.ndarray:
+    """``value`` as float32 [size] ([d] for any d when ``size`` is None), all finite."""
     if isinstance(value, torch.Tensor):
         value = value.detach().cpu().numpy()
     array = np.asarray(value, dtype=np.float32)
-    if shape is not None and array.shape != shape:
-        raise InvalidInput(f"{name} has shape {array.shape}: expected {shape}")
-    if shape is None and array.ndim != 1:
-        raise InvalidInput(f"{name} has shape {array.shape}: expected (d,)")
-    require_finite(name, array)
+    if array.ndim != 1 or (size is not None and array.shape[0] != size):
+        expected = "(d,)" if size is None else f"({size},)"
+        raise InvalidInput(f"{name} has shape {array.shape}: expected {expected}")
+    if not np.isfinite(array).all():
+        require_finite(name, array)           # raises, naming the entries
     return array
 
 
-def _require_scored(best_return: float, actions: torch.Tensor, start: torch.Tensor) -> None:
+def _require_scored(best_return: float, actions: np.ndarray, start: np.ndarray) -> None:
     """Refuse a plan no rollout really scored: when every candidate scored NaN / inf (they
     all became DIVERGED_RETURN), CEM's "best" is a random sample; with NaN networks it is
     every time, and those are +-V_max plans. No plan is better: the executor plays 0 V."""
@@ -252,7 +263,7 @@ def _require_scored(best_return: float, actions: torch.Tensor, start: torch.Tens
         raise InvalidInput(f"plan refused: best predicted return = {best_return!r}, every "
                            "candidate's rollout diverged or scored NaN (non-finite model or "
                            f"networks? predicted start state {start.tolist()})")
-    if not bool(torch.isfinite(actions).all()):
+    if not np.isfinite(actions).all():
         raise InvalidInput(f"plan refused: actions {actions.tolist()} are not finite "
                            "(a NaN policy)")
 
@@ -260,7 +271,7 @@ def _require_scored(best_return: float, actions: torch.Tensor, start: torch.Tens
 def plan(state: Any, pending_actions: Any, model: DynamicsModel, actor: Actor,
          critic1: Critic, critic2: Critic, cfg: PlannerConfig, task: TaskConfig,
          generator: torch.Generator, warm_start_mean: Any = None,
-         shift: int | None = None, kernel: Callable[..., Any] = _cem) -> PlanResult:
+         shift: int | None = None, kernel: Callable[..., Any] = _decide) -> PlanResult:
     """One RT-HCP decision (call under ``torch.inference_mode``; ``HybridPlanner`` does).
 
     ``state`` [4] is s_k, ``pending_actions`` [d] the actions the buffer will play at ticks
@@ -270,31 +281,30 @@ def plan(state: Any, pending_actions: Any, model: DynamicsModel, actor: Actor,
     NaN/inf in ``state`` or ``pending_actions`` raise InvalidInput naming the argument, and
     so does a plan whose best score is not a real return (``_require_scored``).
     """
-    state_t = torch.from_numpy(_checked("state", state, (4,)))
+    state_t = torch.from_numpy(_checked("state", state, 4))
     pending_t = torch.from_numpy(_checked("pending_actions", pending_actions, None))
     shift = max(pending_t.shape[0], 1) if shift is None else shift
-    mean = shifted_mean(warm_start_mean if cfg.warm_start else None, shift, cfg.horizon)
+    horizon = cfg.horizon
+    mean = shifted_mean(warm_start_mean if cfg.warm_start else None, shift, horizon)
     n_pi = cfg.policy_samples
     n_cem = cfg.population - n_pi
     iterations = cfg.iterations if n_cem else 1
-    draws = torch.randn(iterations * cfg.horizon * n_cem + cfg.horizon * n_pi,
-                        generator=generator)
-    split = iterations * cfg.horizon * n_cem
-    noise = draws[:split].view(iterations, cfg.horizon, n_cem)
-    policy_noise = draws[split:].view(cfg.horizon, n_pi)
+    split = iterations * horizon * n_cem
+    draws = torch.randn(split + horizon * n_pi, generator=generator)
+    noise = draws[:split].view(iterations, horizon, n_cem)
+    policy_noise = draws[split:].view(horizon, n_pi)
     nets = _Nets(actor, critic1, critic2, cfg.dtype == "bfloat16")
-    actions, start, mean, best_return, elite_return = kernel(
-        state_t, pending_t, mean, noise, policy_noise, model, nets, cfg, task)
-    _require_scored(float(best_return), actions, start)
-    return PlanResult(actions=actions.numpy().astype(np.float64),
-                      start_state=start.numpy().astype(np.float64),
-                      mean=mean.numpy().astype(np.float64),
-                      predicted_return=float(best_return),
-                      elite_return=float(elite_return))
+    out = kernel(state_t, pending_t, mean, noise, policy_noise, model, nets, cfg,
+                 task).numpy().astype(np.float64)
+    actions, start = out[:horizon], out[horizon:horizon + 4]
+    best_return, elite_return = float(out[-2]), float(out[-1])
+    _require_scored(best_return, actions, start)
+    return PlanResult(actions=actions, start_state=start, mean=out[horizon + 4:-2],
+                      predicted_return=best_return, elite_return=elite_return)
 
 
 def compiled_kernel() -> Callable[..., Any]:
-    """``_cem`` through torch.compile (the default; needs a C++ compiler).
+    """``_decide`` through torch.compile (the default; needs a C++ compiler).
 
     Inductor fuses the model's element-wise ops and, with its C++ wrapper, launches the
     ~600 kernels of a plan without a Python call each. Parameters stay graph inputs (no
@@ -303,7 +313,7 @@ def compiled_kernel() -> Callable[..., Any]:
     about a minute per shape (d), seconds from Inductor's on-disk cache, paid on the first
     plan (``HybridPlanner.warmup``).
     """
-    return torch.compile(_cem, dynamic=False, options={"cpp_wrapper": True})
+    return torch.compile(_decide, dynamic=False, options={"cpp_wrapper": True})
 
 
 class HybridPlanner:
@@ -326,7 +336,7 @@ class HybridPlanner:
         self._previous_mean: np.ndarray | None = None
         self._previous_start_tick: int | None = None
         # compiled lazily: the first plan for each number of pending actions d compiles
-        self._kernel = compiled_kernel() if cfg.torch_compile else _cem
+        self._kernel = compiled_kernel() if cfg.torch_compile else _decide
 
     def warmup(self, pending_steps: int) -> None:
         """One throw-away plan with d = ``pending_steps`` (with ``cfg.torch_compile`` this is
@@ -371,7 +381,7 @@ class HybridPlanner:
 
     @property
     def compiled(self) -> bool:
-        return self._kernel is not _cem
+        return self._kernel is not _decide
 
     def _plan(self, state: Any, pending_actions: Any, shift: int | None) -> PlanResult:
         generator_state = self.generator.get_state()
@@ -390,6 +400,6 @@ class HybridPlanner:
             log.warning("torch.compile of the planner failed, planning eagerly (about "
                         "twice as slow; set planner.torch_compile: false to skip the "
                         "attempt): %s", self.compile_error)
-            self._kernel = _cem
+            self._kernel = _decide
             self.generator.set_state(generator_state)
             return self._plan(state, pending_actions, shift)

@@ -36,7 +36,9 @@ class ClockModel:
         self.targets = torch.as_tensor(targets, dtype=torch.float32)
         self.calls: list[tuple[torch.Tensor, torch.Tensor, bool, int]] = []
 
-    def step(self, state: torch.Tensor, action: torch.Tensor) -> torch.Tensor:
+    def step(self, state: torch.Tensor, action: torch.Tensor, dim: int = -1) -> torch.Tensor:
+        if dim == 0:                        # the planner's columns [4, n]: recorded as rows
+            return self.step(state.t(), action).t()
         self.calls.append((state.clone(), action.clone(),
                            torch.is_autocast_enabled("cpu"), torch.get_num_threads()))
         clock = state[:, 2]
@@ -336,8 +338,9 @@ def test_score_masks_after_the_rotor_limit_and_drops_the_bootstrap() -> None:
     actions = torch.zeros(horizon, 2)
     nets = _Nets(OracleActor(constant=0.0), ConstantCritic(10.0), ConstantCritic(10.0), False)
     discounts = gamma ** torch.arange(horizon, dtype=torch.float32)
-    with torch.inference_mode():
-        returns = _score(next_states, actions, nets, discounts, gamma ** horizon, TASK)
+    with torch.inference_mode():                       # the planner's layout: [H, 4, n]
+        returns = _score(next_states.transpose(1, 2), actions, nets, discounts,
+                         gamma ** horizon, TASK)
     r = task_fn.reward(next_states, actions)
     alive = float(sum(gamma ** t * r[t, 0] for t in range(3)) + gamma ** 3 * 10.0)
     crossed = float(r[0, 1] + gamma * r[1, 1])      # paid for the crossing, then nothing
@@ -385,7 +388,9 @@ def test_a_failing_compile_falls_back_to_eager_with_the_same_plan(monkeypatch,
 class DivergingClockModel(ClockModel):
     """The clock model, but an action above 0.5 sends the state to inf (a diverged model)."""
 
-    def step(self, state: torch.Tensor, action: torch.Tensor) -> torch.Tensor:
+    def step(self, state: torch.Tensor, action: torch.Tensor, dim: int = -1) -> torch.Tensor:
+        if dim == 0:
+            return self.step(state.t(), action).t()
         nxt = super().step(state, action)
         return torch.where((action > 0.5)[:, None], torch.full_like(nxt, math.inf), nxt)
 
