@@ -103,6 +103,18 @@ def test_batch_equals_per_sample(kind):
     torch.testing.assert_close(batched, single, rtol=1e-6, atol=1e-6)
 
 
+@pytest.mark.parametrize("kind", ["hybrid", "mlp"])
+def test_columns_are_the_rows_transposed(kind):
+    """The planner's layout (dim=0, states [4, n]) is the same model, not a second one."""
+    model = _perturbed(kind)
+    state, action = _states(64), _actions(64) * 1.5          # some beyond saturation
+    with torch.inference_mode():
+        rows = model.step(state, action)
+        columns = model.step(state.t().contiguous(), action, dim=0)
+    assert columns.shape == (4, 64)
+    torch.testing.assert_close(columns.t(), rows, rtol=1e-5, atol=1e-5)
+
+
 def test_actions_saturate_like_the_motor():
     model = _perturbed("hybrid")
     state = _states(8)

@@ -70,3 +70,14 @@ def test_prior_step_moves_the_state():
     state = torch.tensor([0.0, 1.0, 0.0, 0.0], dtype=torch.float64)
     nxt = physics.prior_step(state, torch.tensor(0.0, dtype=torch.float64), P, 0.02, 2)
     assert nxt[3] < 0.0 and nxt[1] < 1.0
+
+
+def test_prior_step_on_columns_is_the_row_step_transposed():
+    """dim=0 (the planner's [4, n] layout) computes the same RK4 step."""
+    gen = torch.Generator().manual_seed(2)
+    states = torch.randn(16, 4, generator=gen, dtype=torch.float64)
+    volts = 4.0 * torch.rand(16, generator=gen, dtype=torch.float64)
+    rows = physics.prior_step(states, volts, P, 0.02, substeps=2)
+    columns = physics.prior_step(states.t().contiguous(), volts, P, 0.02, substeps=2, dim=0)
+    assert columns.shape == (4, 16)
+    torch.testing.assert_close(columns.t(), rows, rtol=1e-12, atol=1e-12)

@@ -102,3 +102,22 @@ def test_features_shape_scaling_and_wrap_invariance():
     torch_f = task.features(torch.as_tensor(batch))
     assert tuple(torch_f.shape) == (3, 5, task.FEATURE_DIM)
     np.testing.assert_allclose(torch_f.numpy(), task.features(batch), rtol=1e-12)
+
+
+@pytest.mark.parametrize("as_torch", [False, True])
+def test_reward_termination_and_features_along_another_component_axis(as_torch):
+    """The planner keeps the components on axis 1 of [H, 4, n]: same values as rows."""
+    rng = np.random.default_rng(1)
+    rows = rng.uniform(-1, 1, size=(3, 7, 4)) * np.array([3.0, 4.0, 40.0, 60.0])
+    actions = rng.uniform(-1, 1, size=(3, 7))
+    layout = np.ascontiguousarray(rows.transpose(0, 2, 1))   # [H, 4, n]
+    if as_torch:
+        rows, layout, actions = (torch.as_tensor(x) for x in (rows, layout, actions))
+    cfg = TaskConfig()
+    np.testing.assert_array_equal(np.asarray(task.reward(layout, actions, dim=1)),
+                                  np.asarray(task.reward(rows, actions)))
+    np.testing.assert_array_equal(np.asarray(task.terminated(layout, cfg, dim=1)),
+                                  np.asarray(task.terminated(rows, cfg)))
+    feats = np.asarray(task.features(layout, dim=1))
+    assert feats.shape == (3, task.FEATURE_DIM, 7)
+    np.testing.assert_array_equal(feats.transpose(0, 2, 1), np.asarray(task.features(rows)))
