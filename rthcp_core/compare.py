@@ -252,4 +252,5 @@ def plot(runs: list[Run], result: dict[str, Any], path: Path) -> Path:
     by_path = {str(run.path): run for run in runs}
     curves = {group["group"]: [by_path[p].curve for p in group["runs"]]
               for group in result["groups"]}
-    return grouped_learning_curves(curves, path, result["groups"][0]["threshold"][0])
+    thresholds = [value for group in result["groups"] for value in group["threshold"]]
+    return grouped_learning_curves(curves, path, thresholds)

@@ -26,9 +26,10 @@ def learning_curve(rows: list[dict], path: Path, title: str, threshold: float = 
 
 
 def grouped_learning_curves(groups: dict[str, list[list[dict]]], path: Path,
-                            threshold: float = 300.0) -> Path:
+                            threshold: float | list[float] = 300.0) -> Path:
     """Evaluation return vs environment steps of several runs, one colour per group (the
-    seeds of one configuration), so a group's spread over seeds shows."""
+    seeds of one configuration), so a group's spread over seeds shows. ``threshold``: one
+    success return, or each group's where they differ (one line each)."""
     fig, ax = plt.subplots(figsize=(7, 4))
     for index, (label, curves) in enumerate(groups.items()):
         for i, rows in enumerate(curves):
@@ -39,11 +40,12 @@ def grouped_learning_curves(groups: dict[str, list[list[dict]]], path: Path,
                              legend_loc="lower right")
 
 
-def save_returns_plot(fig, ax, path: Path, threshold: float, xlabel: str, ylabel: str,
-                      legend_loc: str) -> Path:
-    """The frame every returns-vs-experience plot shares: the success threshold, returns on
-    0..510 (an episode pays at most 500), legend and grid; then saved and closed."""
-    ax.axhline(threshold, color="grey", linestyle="--", linewidth=1, label=f"return {threshold:g}")
+def save_returns_plot(fig, ax, path: Path, threshold: float | list[float], xlabel: str,
+                      ylabel: str, legend_loc: str) -> Path:
+    """The frame every returns-vs-experience plot shares: the success threshold(s), returns
+    on 0..510 (an episode pays at most 500), legend and grid; then saved and closed."""
+    for value in sorted(set(threshold if isinstance(threshold, list) else [threshold])):
+        ax.axhline(value, color="grey", linestyle="--", linewidth=1, label=f"return {value:g}")
     ax.set_xlabel(xlabel)
     ax.set_ylabel(ylabel)
     ax.set_ylim(0, 510)

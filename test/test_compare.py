@@ -171,3 +171,23 @@ def test_cli_compares_real_runs_and_evaluates_them(tmp_path, capsys):
     assert (tmp_path / "s0" / "evaluation" / "evaluation.json").is_file()
     assert cli.main(["compare", str(tmp_path / "missing"), "--output", str(out)]) == 2
     assert "not a directory" in capsys.readouterr().err
+
+
+def test_the_plot_draws_every_groups_success_return(tmp_path, monkeypatch):
+    """Groups that differ in task.success_return each get their threshold line, not only
+    the first group's."""
+    from rthcp_core import plots
+    drawn = []
+    monkeypatch.setattr(plots, "save_returns_plot",
+                        lambda fig, ax, path, threshold, *args, **kwargs: drawn.append(threshold))
+    runs = []
+    for name, success in (("a", 300.0), ("b", 250.0)):
+        path = _fake_run(tmp_path / name, [100, 320])
+        config = yaml.safe_load((path / "config.yaml").read_text())
+        config["task"]["success_return"] = success
+        (path / "config.yaml").write_text(yaml.safe_dump(config))
+        runs.append(compare.load_run(path))
+    result = compare.compare(runs)
+    assert [group["threshold"] for group in result["groups"]] == [[300.0], [250.0]]
+    compare.plot(runs, result, tmp_path / "curves.png")
+    assert sorted(drawn[0]) == [250.0, 300.0]
