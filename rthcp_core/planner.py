@@ -21,6 +21,9 @@ work is arranged by op count:
   iterations only re-draw, re-roll and re-score the Gaussian share;
 * rewards, terminations, masks and discounting run once per iteration on the whole [H, N]
   trajectory, not once per step; no host sync inside the loops;
+* states are columns, [4, N], inside the plan (``model.step(..., dim=0)``): each component
+  is contiguous, so Inductor vectorises the prior's RK4, the features and the reward.
+  Over interleaved [N, 4] rows it wrote scalar loops, 3 times slower (0.4 ms of a plan);
 * the whole decision after the random draws (``_cem``) is one pure function of tensors,
   so ``cfg.torch_compile`` (the default) hands it to ``torch.compile`` unchanged. Inductor
   fuses the model's element-wise ops, which almost halves a plan (18 -> 10.5 ms at the
