@@ -2,7 +2,8 @@
 ("hybrid", RT-HCP's physics-informed model) or a plain MLP ("mlp", the data-driven baseline).
 
 Both share one interface, ``step(state[B, 4], action[B]) -> next_state[B, 4]`` (the planner
-passes columns, [4, n] with ``dim=0``), and one structure: ``next = base(state, voltage) + net(inputs) * output_scale``, where ``base`` is the
+passes columns, [4, n] with ``dim=0``), and one structure:
+``next = base(state, voltage) + net(inputs) * output_scale``, where ``base`` is the
 prior (hybrid) or the identity (mlp). The network sees angle-wrapped, fixed-scale inputs
 (``task.features`` plus the action) so it is periodic in the angles like the physics, and so a
 model fitted on early data (pendulum hanging) is not fed inputs blown up by a data-fitted
