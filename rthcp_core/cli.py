@@ -55,8 +55,11 @@ def cmd_train(args) -> int:
 
 def cmd_evaluate(args) -> int:
     from rthcp_core.trainer import evaluate
-    out = Path(args.output or Path(args.checkpoint).parent.parent / "evaluation")
-    report = evaluate(args.checkpoint, args.episodes, out)
+    run_dir = Path(args.checkpoint).parent.parent
+    # an evaluation under another d goes beside the run's own, which `compare` reads
+    default = "evaluation" if args.delay is None else f"evaluation_d{args.delay}"
+    out = Path(args.output or run_dir / default)
+    report = evaluate(args.checkpoint, args.episodes, out, delay_steps=args.delay)
     print(report_json({k: v for k, v in report.items() if k != "per_episode"}))
     print(f"trajectory plot: {out / 'trajectory.png'}")
     return 0
@@ -163,6 +166,9 @@ def build_parser() -> argparse.ArgumentParser:
                    help="a checkpoint file, e.g. <run>/checkpoints/checkpoint_<step>.pt")
     p.add_argument("--episodes", type=_count, default=10,
                    help="evaluation episodes, without exploration noise (default 10)")
+    p.add_argument("--delay", type=_count, metavar="D",
+                   help="run the policy under d = D instead of the d it trained with "
+                        "(output then defaults to <run>/evaluation_d<D>)")
     p.add_argument("--output", help="output directory (default <run>/evaluation)")
     p.set_defaults(func=cmd_evaluate)
 

@@ -54,10 +54,24 @@ class Run:
 
     @property
     def evaluation_is_current(self) -> bool:
-        """Whether the evaluation is of the newest checkpoint (a resumed run has newer ones)."""
-        return (self.evaluation is not None and self.latest_checkpoint is not None
-                and Path(str(self.evaluation.get("checkpoint", ""))).name
-                == self.latest_checkpoint.name)
+        """Whether the evaluation is of the newest checkpoint (a resumed run has newer ones)
+        under the d the run trained with."""
+        return self.evaluation is not None and self.stale_because is None
+
+    @property
+    def stale_because(self) -> str | None:
+        """Why the evaluation does not judge the run's final policy, None if it does (or
+        there is none)."""
+        if self.evaluation is None:
+            return None
+        if self.latest_checkpoint is None or Path(str(self.evaluation.get(
+                "checkpoint", ""))).name != self.latest_checkpoint.name:
+            return "newer checkpoints"
+        trained = self.evaluation.get("trained_delay_steps")   # absent before --delay
+        ran = self.evaluation.get("delay_steps")
+        if trained is not None and ran != trained:
+            return f"evaluated at d = {ran}, trained at d = {trained}"
+        return None
 
     def steps_to(self, threshold: float) -> int | None:
         """Environment steps at the first evaluation reaching ``threshold``, None if none did."""
@@ -188,6 +202,7 @@ def compare(runs: list[Run], threshold: float | None = None) -> dict[str, Any]:
             "evaluated_checkpoint": [Path(str(r.evaluation["checkpoint"])).name
                                      if r.evaluation else None for r in members],
             "evaluation_is_current": [r.evaluation_is_current for r in members],
+            "evaluation_stale_because": [r.stale_because for r in members],
             **{f"policy_{figure}": [_policy(r, figure) for r in members]
                for figure in POLICY_FIGURES},
         })
@@ -226,7 +241,8 @@ def format_table(result: dict[str, Any]) -> str:
             to_thr = group["steps_to_threshold"][i]
             checkpoint = group["evaluated_checkpoint"][i]
             note = "-" if checkpoint is None else checkpoint + (
-                "" if group["evaluation_is_current"][i] else " (STALE: newer checkpoints)")
+                "" if group["evaluation_is_current"][i]
+                else f" (STALE: {group['evaluation_stale_because'][i]})")
             lines.append(
                 f"  {seed!s:>6} {_number(group['delay_steps'][i], 0):>2} "
                 f"{_number(group['steps'][i], 0):>7} "

@@ -292,12 +292,24 @@ def with_trained_delay(config: RunConfig, meta: dict) -> RunConfig:
 
 
 def evaluate(checkpoint: str | Path, episodes: int, output_dir: str | Path,
-             seed: int = 123_456) -> dict:
-    """Return, swing-up time and rotor deviation over N episodes (Table II) + a trajectory."""
+             seed: int = 123_456, delay_steps: int | None = None) -> dict:
+    """Return, swing-up time and rotor deviation over N episodes (Table II) + a trajectory.
+
+    The policy runs under the d it trained with, or under ``delay_steps`` where given: a
+    policy trained at one d judged at another tells what it learned from what the delay
+    does to it.
+    """
     payload = load_checkpoint(checkpoint)
     config = from_dict(RunConfig, payload["config"])
     learner = Learner(config)
     config = with_trained_delay(config, learner.load_payload(payload, with_replay=False))
+    trained_delay = config.delay_steps
+    if delay_steps is not None:
+        if isinstance(delay_steps, bool) or not isinstance(delay_steps, int) \
+                or delay_steps < 1:
+            raise ConfigError(f"evaluate: delay_steps = {delay_steps!r}: must be an "
+                              "integer d >= 1")
+        config = dataclasses.replace(config, delay_steps=delay_steps)
     agent = build_agent(config, learner)
     results = evaluate_episodes(config, agent, episodes, seed)
     per_episode = [dict(episode_metrics(r.states, config.task.period_s),
@@ -308,7 +320,7 @@ def evaluate(checkpoint: str | Path, episodes: int, output_dir: str | Path,
     trajectory(results[best].states, results[best].actions, config.task.period_s,
                out / "trajectory.png", f"{config.algorithm.upper()} (episode {best})")
     report = {"checkpoint": str(checkpoint), "episodes": episodes,
-              "delay_steps": agent.delay_steps,
+              "delay_steps": agent.delay_steps, "trained_delay_steps": trained_delay,
               "return": summarise([e["episode_return"] for e in per_episode]),
               "swing_up_time_s": summarise([e["swing_up_time_s"] for e in per_episode]),
               "rotor_deviation_max_rad": summarise([e["rotor_deviation_max_rad"]

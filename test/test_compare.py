@@ -87,6 +87,21 @@ def test_an_evaluation_of_an_older_checkpoint_is_flagged_stale(tmp_path):
     assert table.count("STALE") == 1
 
 
+def test_an_evaluation_under_another_d_is_flagged_stale(tmp_path):
+    """`rthcp evaluate --delay D` judges a policy under a d it did not train with; written
+    where `compare` reads a run's own evaluation, it must not pass for one."""
+    paths = [_fake_run(tmp_path / name, [100, 400], seed=seed, evaluated=20000)
+             for seed, name in enumerate("ab")]
+    for path, ran in zip(paths, (2, 1)):
+        report = json.loads((path / "evaluation" / "evaluation.json").read_text())
+        report.update(delay_steps=ran, trained_delay_steps=2)
+        (path / "evaluation" / "evaluation.json").write_text(json.dumps(report))
+    own, other = (compare.load_run(path) for path in paths)
+    assert own.evaluation_is_current and not other.evaluation_is_current
+    table = compare.format_table(compare.compare([own, other]))
+    assert table.count("STALE") == 1 and "evaluated at d = 1, trained at d = 2" in table
+
+
 def test_a_policy_that_did_not_always_swing_up_is_shown_so_not_as_unevaluated(tmp_path):
     path = _fake_run(tmp_path / "a", [100, 400], evaluated=20000)
     report = json.loads((path / "evaluation" / "evaluation.json").read_text())

@@ -7,8 +7,8 @@ import numpy as np
 import pytest
 
 from rthcp_core import cli
-from rthcp_core.config import (ModelConfig, PlannerConfig, RunConfig, ScheduleConfig,
-                               TaskConfig, TD3Config)
+from rthcp_core.config import (ConfigError, ModelConfig, PlannerConfig, RunConfig,
+                               ScheduleConfig, TaskConfig, TD3Config)
 from rthcp_core.planner import HybridPlanner
 from rthcp_core.trainer import evaluate, train
 from rthcp_core.twin import make_env
@@ -83,6 +83,21 @@ def test_evaluate_reports_table_two_figures(smoke_run, tmp_path):
                parse_constant=lambda c: pytest.fail(f"non-strict JSON constant {c}"))
     json.loads((out / "summary.json").read_text(),
                parse_constant=lambda c: pytest.fail(f"non-strict JSON constant {c}"))
+
+
+def test_evaluate_runs_the_policy_under_another_d_where_asked(smoke_run, tmp_path, capsys):
+    out, _ = smoke_run
+    checkpoint = sorted((out / "checkpoints").glob("*.pt"))[-1]
+    trained = evaluate(checkpoint, 1, tmp_path / "own")["delay_steps"]
+    assert cli.main(["evaluate", str(checkpoint), "--episodes", "1",
+                     "--delay", str(trained + 1)]) == 0
+    report = json.loads((out / f"evaluation_d{trained + 1}" / "evaluation.json").read_text())
+    assert report["delay_steps"] == trained + 1 and report["trained_delay_steps"] == trained
+    with pytest.raises(ConfigError, match="delay_steps = 0"):
+        evaluate(checkpoint, 1, tmp_path / "bad", delay_steps=0)
+    with pytest.raises(SystemExit):
+        cli.main(["evaluate", str(checkpoint), "--delay", "0"])
+    assert "must be at least 1" in capsys.readouterr().err
 
 
 def test_cli_refuses_an_invalid_config_naming_it(tmp_path, capsys):
