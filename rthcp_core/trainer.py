@@ -299,16 +299,16 @@ def evaluate(checkpoint: str | Path, episodes: int, output_dir: str | Path,
     policy trained at one d judged at another tells what it learned from what the delay
     does to it.
     """
+    if delay_steps is not None and (isinstance(delay_steps, bool)
+                                    or not isinstance(delay_steps, int) or delay_steps < 1):
+        raise ConfigError(f"evaluate: delay_steps = {delay_steps!r}: must be an integer "
+                          "d >= 1")
     payload = load_checkpoint(checkpoint)
     config = from_dict(RunConfig, payload["config"])
     learner = Learner(config)
     config = with_trained_delay(config, learner.load_payload(payload, with_replay=False))
     trained_delay = config.delay_steps
     if delay_steps is not None:
-        if isinstance(delay_steps, bool) or not isinstance(delay_steps, int) \
-                or delay_steps < 1:
-            raise ConfigError(f"evaluate: delay_steps = {delay_steps!r}: must be an "
-                              "integer d >= 1")
         config = dataclasses.replace(config, delay_steps=delay_steps)
     agent = build_agent(config, learner)
     results = evaluate_episodes(config, agent, episodes, seed)
