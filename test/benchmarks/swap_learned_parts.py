@@ -59,6 +59,9 @@ def main() -> None:
     parser.add_argument("--delay", type=int, help="d to plan with (default: A's trained d)")
     parser.add_argument("--episodes", type=int, default=10)
     args = parser.parse_args()
+    for name in ("delay", "episodes"):
+        if getattr(args, name) is not None and getattr(args, name) < 1:
+            parser.error(f"--{name} {getattr(args, name)}: must be at least 1")
     config_a, learner_a = _load(args.checkpoint_a)
     _, learner_b = _load(args.checkpoint_b)
     if args.delay is not None:
