@@ -291,8 +291,20 @@ def with_trained_delay(config: RunConfig, meta: dict) -> RunConfig:
     return dataclasses.replace(config, delay_steps=int(trained))
 
 
+#: the twin's seed for `rthcp evaluate`'s episodes: every evaluation of a policy sees the same ones
+EVALUATION_SEED = 123_456
+
+
+def load_policy(checkpoint: str | Path) -> tuple[RunConfig, Learner]:
+    """A checkpoint's config (with the d its run planned with) and its loaded learner."""
+    payload = load_checkpoint(checkpoint)
+    config = from_dict(RunConfig, payload["config"])
+    learner = Learner(config)
+    return with_trained_delay(config, learner.load_payload(payload, with_replay=False)), learner
+
+
 def evaluate(checkpoint: str | Path, episodes: int, output_dir: str | Path,
-             seed: int = 123_456, delay_steps: int | None = None) -> dict:
+             seed: int = EVALUATION_SEED, delay_steps: int | None = None) -> dict:
     """Return, swing-up time and rotor deviation over N episodes (Table II) + a trajectory.
 
     The policy runs under the d it trained with, or under ``delay_steps`` where given: a
@@ -303,10 +315,7 @@ def evaluate(checkpoint: str | Path, episodes: int, output_dir: str | Path,
                                     or not isinstance(delay_steps, int) or delay_steps < 1):
         raise ConfigError(f"evaluate: delay_steps = {delay_steps!r}: must be an integer "
                           "d >= 1")
-    payload = load_checkpoint(checkpoint)
-    config = from_dict(RunConfig, payload["config"])
-    learner = Learner(config)
-    config = with_trained_delay(config, learner.load_payload(payload, with_replay=False))
+    config, learner = load_policy(checkpoint)
     trained_delay = config.delay_steps
     if delay_steps is not None:
         config = dataclasses.replace(config, delay_steps=delay_steps)

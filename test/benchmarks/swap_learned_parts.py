@@ -20,21 +20,11 @@ from pathlib import Path
 import numpy as np
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[2]))
-from rthcp_core.checkpoint import load_checkpoint  # noqa: E402
-from rthcp_core.config import RunConfig, from_dict  # noqa: E402
+from rthcp_core.config import RunConfig  # noqa: E402
 from rthcp_core.metrics import episode_metrics  # noqa: E402
 from rthcp_core.schedule import Learner  # noqa: E402
-from rthcp_core.trainer import build_agent, evaluate_episodes, with_trained_delay  # noqa: E402
-
-EVALUATION_SEED = 123_456      # rthcp evaluate's
-
-
-def _load(checkpoint: str) -> tuple[RunConfig, Learner]:
-    payload = load_checkpoint(checkpoint)
-    config = from_dict(RunConfig, payload["config"])
-    learner = Learner(config)
-    config = with_trained_delay(config, learner.load_payload(payload, with_replay=False))
-    return config, learner
+from rthcp_core.trainer import (EVALUATION_SEED, build_agent, evaluate_episodes,  # noqa: E402
+                                load_policy)
 
 
 def _pairing(config: RunConfig, model_from: Learner, nets_from: Learner, episodes: int) -> dict:
@@ -62,8 +52,8 @@ def main() -> None:
     for name in ("delay", "episodes"):
         if getattr(args, name) is not None and getattr(args, name) < 1:
             parser.error(f"--{name} {getattr(args, name)}: must be at least 1")
-    config_a, learner_a = _load(args.checkpoint_a)
-    _, learner_b = _load(args.checkpoint_b)
+    config_a, learner_a = load_policy(args.checkpoint_a)
+    _, learner_b = load_policy(args.checkpoint_b)
     if args.delay is not None:
         config_a = dataclasses.replace(config_a, delay_steps=args.delay)
     for name, model_from, nets_from in (("model A + networks B", learner_a, learner_b),
