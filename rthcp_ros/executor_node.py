@@ -102,6 +102,8 @@ class ExecutorNode(Node):
     def values(self) -> dict:
         return {**self.logic.counters(), "states_refused": self.refused_states,
                 "realtime": self.realtime,
+                # who gets the commands (bridge, recorder...): discovery can take seconds
+                "command_subscribers": self.command_pub.get_subscription_count(),
                 "plan_latency_ms_p50": self.plan_latency_ms.percentile(50),
                 "plan_latency_ms_p99": self.plan_latency_ms.percentile(99),
                 "plan_latency_ms_max": self.plan_latency_ms.max(),

@@ -285,6 +285,7 @@ class PlannerNode(Node):
     def values(self) -> dict:
         return {"algorithm": self.run.algorithm, "d": self.delay_steps,
                 "realtime": self.realtime,
+                "plan_subscribers": self.plan_pub.get_subscription_count(),
                 "horizon": self.run.planner.horizon,
                 "compiled": self.hybrid is not None and self.hybrid.compiled,
                 "compile_error": (self.hybrid.compile_error or "") if self.hybrid else "",

@@ -17,6 +17,10 @@ def _armed(probe) -> bool:
     return (probe.diag("executor", "played") or 0) > 0
 
 
+def _subscribers(probe, node: str, topic: str) -> int:
+    return int(probe.diag(node, f"{topic}_subscribers") or 0)
+
+
 def test_graph_runs_records_and_swaps_weights_without_gaps(graph, probe, tmp_path,
                                                            fast_planner):
     learner = Learner(RunConfig(), capacity=100)
@@ -28,9 +32,15 @@ def test_graph_runs_records_and_swaps_weights_without_gaps(graph, probe, tmp_pat
     graph.start("recorder", f"output:={tmp_path / 'bags'}", "bag_name:=run")
     graph.start("executor")
     graph.start("planner", "delay_steps:=0", *fast_planner)
+    assert graph.wait_log("planner", "H_e,min"), graph.procs["planner"].log()
+    # the bag must hold every command and plan from the first tick on, and DDS discovery
+    # can take seconds (once, 38 commands went unrecorded): wait for the recorder's match
+    # (commands: recorder + probe; plans: recorder + executor)
+    assert probe.wait_for(lambda: _subscribers(probe, "executor", "command") >= 2
+                          and _subscribers(probe, "planner", "plan") >= 2, 30, graph), \
+        probe.diagnostics
     graph.start("bridge", "wait_for_subscribers:=4", "eval_every:=2",   # + probe
                 "task.episode_steps:=300")      # >= 2 episodes, one of them an evaluation
-    assert graph.wait_log("planner", "H_e,min"), graph.procs["planner"].log()
     assert probe.wait_for(lambda: _armed(probe), 90, graph), (
         graph.procs["bridge"].log()[-2000:], graph.procs["executor"].log()[-2000:])
     t0 = time.monotonic()
