@@ -17,7 +17,7 @@ task:
   reset_noise: 0.1
   rotor_limit_cos: -0.4
   success_return: 300.0
-  velocity_estimate: filter      # or midpoint: less lag than the robot's filter (BENCHMARKS.md)
+  velocity_estimate: midpoint    # or filter: the robot's velocity filter, the paper's state (README)
 
 physics:
   rotor_length_m: 0.085

@@ -4,7 +4,7 @@
 drives it through ``bridge_logic.BridgeLogic``, which puts every backend behind the one
 ``SafetyLayer`` and decides each tick's voltage.
 ``SerialBackend`` speaks the protocol of the README to the firmware: handshake, Config push,
-streaming States mapped to angles and filtered velocities, sequence-gap accounting, and
+streaming States mapped to angles and rates (the task's estimator), sequence-gap accounting, and
 reconnection with backoff when the port vanishes. Every way out of it commands 0 V first.
 """
 from __future__ import annotations
@@ -22,7 +22,7 @@ from typing import Any, Callable, Protocol, runtime_checkable
 import numpy as np
 
 from rthcp_core import protocol as proto
-from rthcp_core.config import FurutaParams, RunConfig, SerialConfig
+from rthcp_core.config import FurutaParams, RunConfig, SerialConfig, TaskConfig
 from rthcp_core.sensing import Encoder, rate_estimator
 from rthcp_core.validation import InvalidInput, require_finite
 
@@ -227,7 +227,8 @@ class SerialBackend:
 
     def __init__(self, config: SerialConfig | None = None, max_voltage_v: float = 4.0,
                  serial_factory: Callable[..., Any] | None = None,
-                 velocity_estimate: str = "filter", params: FurutaParams | None = None):
+                 velocity_estimate: str = TaskConfig.velocity_estimate,
+                 params: FurutaParams | None = None):
         """``velocity_estimate`` and ``params``: the run's ``task.velocity_estimate`` and
         physics, so the rates are formed as in the twin the policy may have learned on."""
         self.config = config if config is not None else SerialConfig()

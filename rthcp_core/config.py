@@ -100,9 +100,10 @@ class TaskConfig:
     reset_noise: float = 0.1         # initial state components uniform in +-reset_noise
     rotor_limit_cos: float = -0.4    # terminate when cos(theta) < this (about +-113.6 deg)
     success_return: float = 300.0    # the paper's threshold reward
-    velocity_estimate: str = "filter"  # rates in the state: "filter" (the robot's filter,
-    #                                    the paper's) or "midpoint" (the finite difference
-    #                                    advanced half a tick with the prior: less lag)
+    velocity_estimate: str = "midpoint"  # rates in the state: "midpoint" (the finite
+    #                                      difference advanced half a tick with the prior:
+    #                                      a third of the filter's error) or "filter" (the
+    #                                      robot's velocity filter: the paper's state)
 
     def __post_init__(self) -> None:
         _positive(self, "period_s", "episode_steps", "max_voltage_v")

@@ -15,10 +15,10 @@ the prior leaves out, each a named term of ``TwinConfig`` that is off when set t
 
 integrated with RK4 (``physics.rk4_step``, as the prior) at ``period_s / substeps``, the
 voltage held within each substep. The agent observes what the robot would: encoder-quantised,
-noisy angles and velocities from the robot's velocity filter (or, with
-``task.velocity_estimate: midpoint``, the host's estimate from those angles, as the serial
-backend forms it: ``sensing.MidpointVelocityEstimator``). With ``TwinConfig.ideal()``
-every term is off and the observation is the exact state, so the twin then reproduces
+noisy angles and the rates ``task.velocity_estimate`` names: by default the host's estimate
+from those angles (``sensing.MidpointVelocityEstimator``, as the serial backend forms it),
+or with ``filter`` the robot's velocity filter. With ``TwinConfig.ideal()`` every term is
+off and the observation is the exact state, so the twin then reproduces
 ``physics.prior_step`` at equal substeps (the tests hold it to that).
 """
 from __future__ import annotations
@@ -65,8 +65,9 @@ class FurutaTwinEnv(gymnasium.Env):
         # Noise is specified in counts; with exact angles a count means 2 pi / 2048 rad.
         self._noise_rad = (self.twin.angle_noise_counts * 2.0 * math.pi
                            / (self.twin.encoder_counts or 2048))
-        self._exact_velocities = (self.task.velocity_estimate == "filter"
-                                  and self.twin.velocity_cutoff_rad_s == 0
+        # sensing switched off (TwinConfig.ideal()): the exact rates, whichever estimator
+        # the task names, so the ideal twin observes the exact state
+        self._exact_velocities = (self.twin.velocity_cutoff_rad_s == 0
                                   and self.twin.encoder_counts == 0
                                   and self.twin.angle_noise_counts == 0)
         # the robot's filter, or the host's estimator that replaces it (from the prior)

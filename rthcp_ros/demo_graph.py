@@ -607,7 +607,7 @@ def main(argv: list[str] | None = None) -> int:
                         help="ROS_DOMAIN_ID of the graph (default: a free one in 100..200)")
     parser.add_argument("--run-config", type=_run_config, default=None,
                         help="a RunConfig YAML for the nodes (as config/train.yaml; e.g. "
-                             "task.velocity_estimate: midpoint); default: the defaults")
+                             "task.velocity_estimate: filter); default: the defaults")
     args = parser.parse_args(argv)
     domain_id = args.domain_id if args.domain_id is not None else pick_domain_id(random.Random())
     return run_demo(args.output, args.minutes, domain_id, args.run_config)

@@ -132,10 +132,10 @@ def test_networks_from_payload_refuses_a_checkpoint_of_another_run_configuration
     _, wider = _small_payload(td3={"hidden_sizes": [32, 32]})
     with pytest.raises(ConfigError, match=r"td3.hidden_sizes = \[32, 32\] there, \[16, 16\]"):
         networks_from_payload(wider, expected=planner_run)
-    # networks learned on the midpoint rates do not plan on the filter's
-    _, midpoint = _small_payload(task={"velocity_estimate": "midpoint"})
-    with pytest.raises(ConfigError, match=r"task.velocity_estimate = 'midpoint' there, 'filter'"):
-        networks_from_payload(midpoint, expected=planner_run)
+    # networks learned on the filter's rates do not plan on the midpoint estimate's
+    _, filtered = _small_payload(task={"velocity_estimate": "filter"})
+    with pytest.raises(ConfigError, match=r"task.velocity_estimate = 'filter' there, 'midpoint'"):
+        networks_from_payload(filtered, expected=planner_run)
     # the planner's own search settings are no property of the weights
     tuned = from_dict(RunConfig, {"td3": {"hidden_sizes": [16, 16]},
                                   "planner": {"population": 64, "elites": 8,

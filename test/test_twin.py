@@ -26,9 +26,9 @@ def _actions(n: int, seed: int = 0) -> np.ndarray:
     return np.random.default_rng(seed).uniform(-1.0, 1.0, size=(n, 1)).astype(np.float32)
 
 
-def _rollout(twin: TwinConfig, actions: np.ndarray, start=SWING, params=None):
+def _rollout(twin: TwinConfig, actions: np.ndarray, start=SWING, params=None, task=None):
     """(observations, true states) of an open-loop run; termination is ignored on purpose."""
-    env = FurutaTwinEnv(params=params, twin=twin)
+    env = FurutaTwinEnv(task=task, params=params, twin=twin)
     obs, info = env.reset(seed=0, options={"state": start})
     observed, true = [obs], [info["true_state"]]
     for a in actions:
@@ -83,15 +83,18 @@ def test_frictionless_twin_conserves_energy():
 
 @pytest.mark.parametrize("name", DYNAMIC_EFFECTS + SENSING_EFFECTS)
 def test_each_effect_switches_on_and_off(name):
-    """On alone vs ideal, and off alone vs default: both change what the agent sees."""
+    """On alone vs ideal, and off alone vs default: both change what the agent sees.
+
+    The robot's velocity filter is seen only where the task takes its rates from it."""
     actions = _actions(50, seed=2)
     dynamic = name in DYNAMIC_EFFECTS
     pick = 1 if dynamic else 0   # dynamics show in the true state, sensing in the observation
+    task = TaskConfig(velocity_estimate="filter") if name == "velocity_cutoff_rad_s" else None
     only_on = dataclasses.replace(IDEAL, **{name: getattr(DEFAULT, name)})
     only_off = dataclasses.replace(DEFAULT, **{name: getattr(IDEAL, name)})
     for base, changed in ((IDEAL, only_on), (DEFAULT, only_off)):
-        a = _rollout(base, actions)[pick]
-        b = _rollout(changed, actions)[pick]
+        a = _rollout(base, actions, task=task)[pick]
+        b = _rollout(changed, actions, task=task)[pick]
         assert np.abs(a - b).max() > 1e-4, f"{name} made no difference against {base}"
     if dynamic:   # the sensing stays exact when only a dynamic term is on
         observed, true = _rollout(only_on, actions)
@@ -295,19 +298,35 @@ def test_make_env_uses_the_run_config():
 # --------------------------------------------------------------------- sensing, in detail
 
 def test_observed_rates_are_the_robot_filter_of_the_observed_angles():
-    """The agent's rates come from the robot's filter run on what the encoder reported (not
-    on the true angles), primed at reset with the true rates; noise alone already makes
-    them inexact."""
+    """With ``task.velocity_estimate: filter`` the agent's rates come from the robot's filter
+    run on what the encoder reported (not on the true angles), primed at reset with the true
+    rates; noise alone already makes them inexact."""
     from rthcp_core.sensing import VelocityFilter
     actions = _actions(40, seed=6)
     noise_only = dataclasses.replace(IDEAL, angle_noise_counts=DEFAULT.angle_noise_counts)
     for twin in (DEFAULT, noise_only):
-        observed, true = _rollout(twin, actions)
+        observed, true = _rollout(twin, actions, task=TaskConfig(velocity_estimate="filter"))
         filt = VelocityFilter(TaskConfig().period_s, twin.velocity_cutoff_rad_s)
         filt.reset(observed[0, :2], true[0, 2:])
         expected = np.array([filt.update(angles) for angles in observed[1:, :2]])
         np.testing.assert_allclose(observed[1:, 2:], expected, rtol=0, atol=1e-12)
         assert np.abs(observed[1:, 2:] - true[1:, 2:]).max() > 1e-3, twin
+
+
+def test_default_rates_are_the_midpoint_estimate_of_the_observed_angles():
+    """By default the rates are the host's midpoint estimate from the reported angles and
+    the voltage commanded over each tick: the twin's own filter plays no part."""
+    from rthcp_core.sensing import MidpointVelocityEstimator
+    actions = _actions(40, seed=6)
+    observed, true = _rollout(DEFAULT, actions)
+    unfiltered, _ = _rollout(dataclasses.replace(DEFAULT, velocity_cutoff_rad_s=0.0), actions)
+    np.testing.assert_array_equal(observed, unfiltered)
+    estimator = MidpointVelocityEstimator(FurutaParams(), TaskConfig().period_s)
+    estimator.reset(observed[0, :2])
+    expected = np.array([estimator.update(angles, voltage_v=TaskConfig().max_voltage_v * a[0])
+                         for angles, a in zip(observed[1:, :2], actions)])
+    np.testing.assert_allclose(observed[1:, 2:], expected, rtol=0, atol=1e-12)
+    assert np.abs(observed[1:, 2:] - true[1:, 2:]).max() > 1e-3
 
 
 def test_default_twin_reports_whole_encoder_counts():

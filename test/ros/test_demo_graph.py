@@ -116,8 +116,8 @@ def test_bad_arguments_are_refused_naming_them(args, message, capsys):
 
 def test_a_run_config_goes_to_every_node_that_takes_one_and_a_bad_one_is_refused_first(
         tmp_path, capsys):
-    good = tmp_path / "midpoint.yaml"
-    good.write_text("task:\n  velocity_estimate: midpoint\n")
+    good = tmp_path / "filter.yaml"
+    good.write_text("task:\n  velocity_estimate: filter\n")
     params = node_params(tmp_path / "out", "bag", None, good)
     for node in ("bridge", "executor", "planner", "learner"):
         assert f"run_config:={good.resolve()}" in params[node], params[node]
