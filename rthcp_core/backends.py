@@ -4,8 +4,9 @@
 drives it through ``bridge_logic.BridgeLogic``, which puts every backend behind the one
 ``SafetyLayer`` and decides each tick's voltage.
 ``SerialBackend`` speaks the protocol of the README to the firmware: handshake, Config push,
-streaming States mapped to angles and rates (the task's estimator), sequence-gap accounting, and
-reconnection with backoff when the port vanishes. Every way out of it commands 0 V first.
+streaming States mapped to angles and rates (the task's estimator), sequence-gap
+accounting, and reconnection with backoff when the port vanishes. Every way out of it
+commands 0 V first.
 """
 from __future__ import annotations
 

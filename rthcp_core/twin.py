@@ -70,7 +70,7 @@ class FurutaTwinEnv(gymnasium.Env):
         self._exact_velocities = (self.twin.velocity_cutoff_rad_s == 0
                                   and self.twin.encoder_counts == 0
                                   and self.twin.angle_noise_counts == 0)
-        # the robot's filter, or the host's estimator that replaces it (from the prior)
+        # the task's rates: the host's midpoint estimate (from the prior) or the robot's filter
         self._rates = rate_estimator(self.task.velocity_estimate, self.task.period_s,
                                      self.twin.velocity_cutoff_rad_s, self.params)
 
