@@ -222,6 +222,11 @@ def bench_plan(cfg: PlannerConfig | None = None, *, task: TaskConfig | None = No
     settings); ``ratio_p50`` compares medians and ``ratio_p99`` tails (on a loaded machine
     the floor's own p99 / p50 can exceed 1.25). Networks and model carry untrained weights:
     the cost of a plan does not depend on their values.
+
+    The ``cpu_*`` figures time the same calls on the thread's CPU clock, which does not run
+    while the core is taken away (another process, or the hypervisor on a VM): where the
+    wall-clock tail is long and the CPU-clock tail is not, the tail is the machine's, not
+    the plan's. The deadline and the targets are wall clock.
     """
     from rthcp_core.model import make_model
     from rthcp_core.td3 import TD3Agent
@@ -249,22 +254,25 @@ def bench_plan(cfg: PlannerConfig | None = None, *, task: TaskConfig | None = No
             if feats.shape[0] < cfg.population:
                 feats = feats.repeat(math.ceil(cfg.population / feats.shape[0]), 1)
             feats = feats[:cfg.population].contiguous()
-        plan_s, floor_s = [], []
+        # (wall, CPU) seconds per call: plan, floor
+        timed: tuple[list[tuple[float, float]], ...] = ([], [])
         for i, state in enumerate(states):
             # alternate the order so neither side always runs on a warm cache
             for which in ((0, 1) if i % 2 == 0 else (1, 0)):
-                start = time.perf_counter()
+                start, cpu_start = time.perf_counter(), time.thread_time()
                 if which == 0:
                     planner.plan(state, pending)
                 else:
                     with torch.inference_mode():
                         _floor(agent, feats, cfg.iterations, bfloat16)
-                elapsed = time.perf_counter() - start
                 if i >= warmup:
-                    (plan_s if which == 0 else floor_s).append(elapsed)
+                    timed[which].append((time.perf_counter() - start,
+                                         time.thread_time() - cpu_start))
     finally:
         torch.set_num_threads(previous_threads)
-    plan_stats, floor_stats = _summary_ms(plan_s), _summary_ms(floor_s)
+    (plan_stats, plan_cpu), (floor_stats, floor_cpu) = (
+        (_summary_ms([wall for wall, _ in calls]), _summary_ms([cpu for _, cpu in calls]))
+        for calls in timed)
     return {
         "p50_ms": plan_stats["p50_ms"], "p99_ms": plan_stats["p99_ms"],
         "mean_ms": plan_stats["mean_ms"], "std_ms": plan_stats["std_ms"],
@@ -273,6 +281,9 @@ def bench_plan(cfg: PlannerConfig | None = None, *, task: TaskConfig | None = No
         "ratio": plan_stats["p99_ms"] / floor_stats["p50_ms"],
         "ratio_p50": plan_stats["p50_ms"] / floor_stats["p50_ms"],
         "ratio_p99": plan_stats["p99_ms"] / floor_stats["p99_ms"],   # tails vs tails
+        "cpu_p50_ms": plan_cpu["p50_ms"], "cpu_p99_ms": plan_cpu["p99_ms"],
+        "floor_cpu_ms": floor_cpu["p50_ms"], "floor_cpu_p99_ms": floor_cpu["p99_ms"],
+        "cpu_ratio": plan_cpu["p99_ms"] / floor_cpu["p50_ms"],
         "dtype": cfg.dtype, "threads": cfg.threads, "population": cfg.population,
         "policy_samples": cfg.policy_samples, "iterations": cfg.iterations,
         "horizon": cfg.horizon, "elites": cfg.elites, "pending_steps": pending_steps,

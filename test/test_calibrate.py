@@ -80,9 +80,12 @@ def test_bench_plan_dict_is_json_and_consistent() -> None:
     out = bench_plan(TINY, td3_cfg=TINY_NETS, n=6, warmup=2)
     json.dumps(out)
     for key in ("p50_ms", "p99_ms", "floor_ms", "floor_p99_ms", "ratio", "ratio_p50",
-                "ratio_p99"):
+                "ratio_p99", "cpu_p50_ms", "cpu_p99_ms", "floor_cpu_ms", "cpu_ratio"):
         assert out[key] > 0
     assert out["ratio"] == pytest.approx(out["p99_ms"] / out["floor_ms"])
+    assert out["cpu_ratio"] == pytest.approx(out["cpu_p99_ms"] / out["floor_cpu_ms"])
+    # one thread: the calls cannot use more CPU time than they take
+    assert out["cpu_p50_ms"] <= out["p50_ms"] + 0.05
     assert (out["dtype"], out["threads"], out["population"], out["horizon"]) == \
         ("float32", 1, 16, 3)
     assert out["n"] == 6 and out["hidden_sizes"] == [8, 8] and not out["torch_compile"]
@@ -120,16 +123,24 @@ def test_he_min_counts_exact_multiples_that_float_division_lands_just_below(
 # ------------------------------------------------ the timing loops, on a scripted clock
 
 class _Clock:
-    """perf_counter that moves only when the fake work says so (milliseconds)."""
+    """perf_counter (and the thread's CPU clock) that move only when the fake work says so
+    (milliseconds); a stall moves the wall clock alone, as a core taken away does."""
 
     def __init__(self) -> None:
-        self.now_s = 0.0
+        self.now_s = self.cpu_s = 0.0
         self.slept_s: list[float] = []
 
     def perf_counter(self) -> float:
         return self.now_s
 
+    def thread_time(self) -> float:
+        return self.cpu_s
+
     def advance(self, ms: float) -> None:
+        self.now_s += ms / 1e3
+        self.cpu_s += ms / 1e3
+
+    def stall(self, ms: float) -> None:
         self.now_s += ms / 1e3
 
     def sleep(self, seconds: float) -> None:
@@ -207,6 +218,8 @@ def test_bench_plan_times_planner_and_floor_apart_with_the_plan_settings(monkeyp
         def plan(self, state, pending):
             threads.append(torch.get_num_threads())
             super().plan(state, pending)
+            if self.calls == warmup + n:        # the last timed plan: the core taken away
+                clock.stall(40.0)
 
     def floor(agent, feats, iterations, bfloat16):
         floors.append((feats.shape[0], iterations, bfloat16))
@@ -225,9 +238,13 @@ def test_bench_plan_times_planner_and_floor_apart_with_the_plan_settings(monkeyp
         torch.set_num_threads(before)
     assert threads == [1] * (n + warmup)                     # the planner ran on cfg.threads
     assert floors == [(16, 4, True)] * (n + warmup)
-    assert out["p50_ms"] == out["p99_ms"] == out["max_ms"] == pytest.approx(3.0)
+    assert out["p50_ms"] == pytest.approx(3.0) and out["max_ms"] == pytest.approx(43.0)
+    assert out["p99_ms"] > 30.0                     # the stall is in the wall-clock tail
     assert out["floor_ms"] == out["floor_p99_ms"] == pytest.approx(1.0)
-    assert out["ratio"] == pytest.approx(3.0)
+    assert out["ratio"] == pytest.approx(out["p99_ms"])
+    # ... and not on the CPU clock
+    assert out["cpu_p50_ms"] == out["cpu_p99_ms"] == pytest.approx(3.0)
+    assert out["floor_cpu_ms"] == pytest.approx(1.0) and out["cpu_ratio"] == pytest.approx(3.0)
 
 
 def test_calibration_accepts_d_equal_to_the_horizon_and_pauses_between_attempts(
