@@ -111,3 +111,4 @@ schedule:
   final_eval_episodes: 10
   checkpoint_every: 5000
   stop_return: 0.0
+  background_eval: true    # evaluations in a second process, beside the training (same rows)

@@ -272,6 +272,9 @@ class ScheduleConfig:
     final_eval_episodes: int = 10        # headless only (ROS: ignored): last evaluation's episodes
     checkpoint_every: int = 5000         # headless only (ROS: ignored): checkpoint every N steps
     stop_return: float = 0.0  # headless only (ROS: ignored): stop at this eval return (0 = never)
+    background_eval: bool = True         # headless only (ROS: ignored): evaluate in a
+                                         # second process beside the training (the rows
+                                         # in line gives); in line when stop_return is set
 
     def __post_init__(self) -> None:
         _positive(self, "total_steps", "updates_per_step", "model_fit_every", "eval_every",
@@ -279,6 +282,8 @@ class ScheduleConfig:
                   "imagination_every", "imagination_horizon")
         _non_negative(self, "learning_starts", "model_fit_first", "imagination_rollouts",
                       "imagination_updates", "stop_return")
+        _require(isinstance(self.background_eval, bool), "ScheduleConfig.background_eval",
+                 self.background_eval, "must be true or false")
 
 
 @dataclass

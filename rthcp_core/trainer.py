@@ -23,6 +23,7 @@ from rthcp_core.calibrate import calibrated_delay, decision_times
 from rthcp_core.checkpoint import latest_checkpoint, load_checkpoint, save_checkpoint
 from rthcp_core.config import ConfigError, RunConfig, from_dict, to_dict
 from rthcp_core.controllers import make_controller
+from rthcp_core.evaluation import EvaluationJob, make_evaluations, run_episodes, snapshot_weights
 from rthcp_core.metrics import episode_metrics, report_json, summarise
 from rthcp_core.planner import HybridPlanner
 from rthcp_core.plots import learning_curve, trajectory
@@ -102,17 +103,18 @@ def make_runner(config: RunConfig, agent: Agent, env, seed: int) -> DelayMDPRunn
 
 def evaluate_episodes(config: RunConfig, agent: Agent, episodes: int, seed: int) -> list:
     """Episodes without exploration noise on a separately seeded twin."""
-    env = make_env(config)
-    runner = make_runner(config, agent, env, seed)
-    return [runner.run_episode(explore=False, seed=seed + i) for i in range(episodes)]
+    return run_episodes(config, agent.controller, agent.delay_steps, agent.plan_times_s,
+                        make_env(config), episodes, seed)
 
 
-def _row(step, episodes, wall_s, results, train_return, delay) -> dict:
+def _row(job: EvaluationJob, results, delay) -> dict:
+    """An eval.csv row: the training's step, episodes and clock when the weights were
+    taken (an evaluation beside the training finishes later), and the episodes' outcome."""
     returns = np.array([r.episode_return for r in results])
-    return {"step": step, "episodes": episodes, "wall_s": round(wall_s, 1),
+    return {"step": job.step, "episodes": job.episodes_trained, "wall_s": round(job.wall_s, 1),
             "eval_return_mean": float(returns.mean()), "eval_return_std": float(returns.std()),
             "eval_return_min": float(returns.min()), "eval_return_max": float(returns.max()),
-            "train_return_last": train_return, "gaps": int(sum(r.gaps for r in results)),
+            "train_return_last": job.train_return, "gaps": int(sum(r.gaps for r in results)),
             "late_plans": int(sum(r.late_plans for r in results)), "delay_steps": delay}
 
 
@@ -169,46 +171,64 @@ def train(config: RunConfig, output_dir: str | Path, progress: bool = True,
         if bar is not None:
             bar.update(1)
 
-    while True:
-        step = counter["step"]
-        finished = step >= sched.total_steps
-        # the last row always evaluates the final policy (summary's final_eval_return),
-        # with final_eval_episodes episodes
-        if step >= next_eval or (finished and rows and rows[-1]["step"] != step):
-            episodes = sched.final_eval_episodes if finished else sched.eval_episodes
-            results = evaluate_episodes(config, agent, episodes,
-                                        seed=10_000 + 97 * len(rows))
-            rows.append(_row(step, episode, time.perf_counter() - t0, results, train_return,
-                             agent.delay_steps))
+    evaluations = make_evaluations(config, agent.delay_steps, agent.plan_times_s)
+    submitted = len(rows)                      # evaluations so far: the next one's seed
+    last_evaluated = rows[-1]["step"] if rows else None
+
+    def collect(wait_before_step: int | None = None) -> None:
+        for job, results in evaluations.finished(wait_before_step):
+            rows.append(_row(job, results, agent.delay_steps))
             _write_rows(out / "eval.csv", rows)
-            next_eval = _next_multiple(step, sched.eval_every)
             if bar is not None:
                 bar.set_postfix(eval=f"{rows[-1]['eval_return_mean']:.0f}",
                                 last=f"{train_return:.0f}")
-        done = finished or (
-            bool(rows) and 0 < sched.stop_return <= rows[-1]["eval_return_mean"])
-        if step >= next_ckpt or done:
-            payload = learner.checkpoint_payload(step, episode)
-            # what the run adds to the learner's state: the d it planned with (resuming and
-            # evaluating keep it, with_trained_delay), the time it has taken so far and the
-            # controller's random draws
-            payload["meta"].update(delay_steps=int(agent.delay_steps),
-                                   wall_s=time.perf_counter() - t0,
-                                   cpu_s=time.process_time() - cpu0)
-            payload["agent_random"] = agent.random_state()
-            save_checkpoint(out / "checkpoints" / f"checkpoint_{step:08d}.pt", payload)
-            next_ckpt = _next_multiple(step, sched.checkpoint_every)
-        if done:
-            break
-        result = runner.run_episode(explore=True, seed=episode_seed(config.seed, episode),
-                                    on_transition=on_transition, on_step=on_step)
-        episode += 1
-        train_return = result.episode_return
-        if learner.between_episodes(counter["step"]):
-            agent.controller.set_networks(learner.model, learner.agent)
-        if bar is not None:
-            bar.set_postfix(eval=f"{rows[-1]['eval_return_mean']:.0f}" if rows else "-",
-                            last=f"{train_return:.0f}", d=agent.delay_steps)
+
+    try:
+        while True:
+            step = counter["step"]
+            finished = step >= sched.total_steps
+            # the last row always evaluates the final policy (summary's final_eval_return),
+            # with final_eval_episodes episodes
+            if step >= next_eval or (finished and submitted and last_evaluated != step):
+                episodes = sched.final_eval_episodes if finished else sched.eval_episodes
+                evaluations.submit(EvaluationJob(
+                    step=step, episodes_trained=episode, wall_s=time.perf_counter() - t0,
+                    train_return=train_return, episodes=episodes,
+                    seed=10_000 + 97 * submitted,
+                    weights=snapshot_weights(learner.model, learner.agent)))
+                submitted += 1
+                last_evaluated = step
+                next_eval = _next_multiple(step, sched.eval_every)
+            # a checkpoint waits for the rows of the steps before it (see
+            # BackgroundEvaluations); the end of the run waits for all of them
+            collect(wait_before_step=step + 1 if finished else
+                    step if step >= next_ckpt else None)
+            done = finished or (
+                bool(rows) and 0 < sched.stop_return <= rows[-1]["eval_return_mean"])
+            if step >= next_ckpt or done:
+                payload = learner.checkpoint_payload(step, episode)
+                # what the run adds to the learner's state: the d it planned with (resuming
+                # and evaluating keep it, with_trained_delay), the time it has taken so far
+                # and the controller's random draws
+                payload["meta"].update(delay_steps=int(agent.delay_steps),
+                                       wall_s=time.perf_counter() - t0,
+                                       cpu_s=time.process_time() - cpu0)
+                payload["agent_random"] = agent.random_state()
+                save_checkpoint(out / "checkpoints" / f"checkpoint_{step:08d}.pt", payload)
+                next_ckpt = _next_multiple(step, sched.checkpoint_every)
+            if done:
+                break
+            result = runner.run_episode(explore=True, seed=episode_seed(config.seed, episode),
+                                        on_transition=on_transition, on_step=on_step)
+            episode += 1
+            train_return = result.episode_return
+            if learner.between_episodes(counter["step"]):
+                agent.controller.set_networks(learner.model, learner.agent)
+            if bar is not None:
+                bar.set_postfix(eval=f"{rows[-1]['eval_return_mean']:.0f}" if rows else "-",
+                                last=f"{train_return:.0f}", d=agent.delay_steps)
+    finally:
+        evaluations.close()
     if bar is not None:
         bar.close()
     wall_s = time.perf_counter() - t0
@@ -221,6 +241,7 @@ def train(config: RunConfig, output_dir: str | Path, progress: bool = True,
                "plan_p99_ms": (float(np.percentile(agent.plan_times_s, 99)) * 1e3
                                if agent.plan_times_s else None),
                "steps_to_threshold": steps_to_threshold(rows, config.task.success_return),
+               "evaluation_worker_cpu_s": round(evaluations.cpu_s, 1),
                "final_eval_return": rows[-1]["eval_return_mean"],
                "best_eval_return": max(r["eval_return_mean"] for r in rows),
                "learner": dict(vars(learner.stats))}

@@ -114,12 +114,12 @@ def test_parameter_table_lists_what_a_node_declares_in_order():
 
 
 def test_descriptions_say_what_the_ros_nodes_do_with_the_parameter():
-    # the learner declares the whole schedule section; five fields only the headless runner
+    # the learner declares the whole schedule section; six fields only the headless runner
     # reads, and max_episodes said "stop publishing" while the idle bridge publishes on
     from rthcp_core.config import ScheduleConfig
     schedule = describe_fields(ScheduleConfig)
     for name in ("stop_return", "eval_every", "eval_episodes", "final_eval_episodes",
-                 "checkpoint_every"):
+                 "checkpoint_every", "background_eval"):
         assert "ROS: ignored" in schedule[name], (name, schedule[name])
     assert "ROS" not in schedule["learning_starts"]
     max_episodes = describe_fields(BridgeParams)["max_episodes"]
