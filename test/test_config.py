@@ -20,6 +20,7 @@ CONFIG_DIR = Path(__file__).resolve().parents[1] / "config"
     ({"colour": "red"}, "unknown key(s) ['colour']"),
     ({"planner": {"horizon": "five"}}, "RunConfig.planner.horizon = 'five': must be an integer"),
     ({"planner": {"warm_start": 1}}, "must be true or false"),
+    ({"schedule": {"background_eval": "yes"}}, "background_eval = 'yes'"),
     ({"algorithm": "ppo"}, "RunConfig.algorithm = 'ppo'"),
     # TD3 decides one action at a time: with d = 2 every other tick played 0 V
     ({"algorithm": "td3", "delay_steps": 2}, "RunConfig.delay_steps = 2: must be 0 (calibrate) or 1"),

@@ -115,11 +115,14 @@ def test_cli_refuses_a_corrupt_checkpoint(tmp_path, capsys):
 
 
 # A TD3 run of a few hundred 50-step ticks: seconds, for the resume bookkeeping tests.
+# Evaluations in line: a worker process costs seconds to start (test_evaluation.py runs
+# these configs with one too).
 TINY = RunConfig(
     algorithm="td3", seed=0, delay_steps=1, task=TaskConfig(episode_steps=50),
     td3=TD3Config(hidden_sizes=[16, 16], batch_size=32),
     schedule=ScheduleConfig(total_steps=300, learning_starts=64, eval_every=100,
-                            eval_episodes=1, final_eval_episodes=2, checkpoint_every=200))
+                            eval_episodes=1, final_eval_episodes=2, checkpoint_every=200,
+                            background_eval=False))
 
 
 def _eval_steps(out):
@@ -300,11 +303,11 @@ def test_resuming_into_another_experiment_is_refused(tmp_path):
 
 def test_the_final_row_evaluates_final_eval_episodes_the_others_eval_episodes(tmp_path,
                                                                              monkeypatch):
-    from rthcp_core import trainer
+    from rthcp_core.evaluation import Evaluator
     asked = []
-    original = trainer.evaluate_episodes
-    monkeypatch.setattr(trainer, "evaluate_episodes", lambda config, agent, episodes, seed:
-                        asked.append(episodes) or original(config, agent, episodes, seed))
+    original = Evaluator.run
+    monkeypatch.setattr(Evaluator, "run", lambda self, weights, episodes, seed:
+                        asked.append(episodes) or original(self, weights, episodes, seed))
     config = dataclasses.replace(TINY, schedule=dataclasses.replace(
         TINY.schedule, total_steps=150, final_eval_episodes=3))
     train(config, tmp_path, progress=False)
