@@ -319,6 +319,14 @@ def compiled_kernel() -> Callable[..., Any]:
     return torch.compile(_decide, dynamic=False, options={"cpp_wrapper": True})
 
 
+def native_bfloat16() -> bool:
+    """Whether this CPU multiplies bf16 natively (oneDNN's own check; False if unknown)."""
+    try:
+        return bool(torch.ops.mkldnn._is_mkldnn_bf16_supported())
+    except (AttributeError, RuntimeError):
+        return False
+
+
 class HybridPlanner:
     """The stateful planner the ROS planner node and the headless runner share.
 
@@ -340,6 +348,10 @@ class HybridPlanner:
         self._previous_start_tick: int | None = None
         # compiled lazily: the first plan for each number of pending actions d compiles
         self._kernel = compiled_kernel() if cfg.torch_compile else _decide
+        if cfg.dtype == "bfloat16" and not native_bfloat16():
+            log.warning("planner.dtype bfloat16 on a CPU without native bf16 (no AVX512-BF16 "
+                        "or AMX): torch emulates it, about 10 times slower than float32 "
+                        "(BENCHMARKS.md, AMD EPYC); use float32 here")
 
     def warmup(self, pending_steps: int) -> None:
         """One throw-away plan with d = ``pending_steps`` (with ``cfg.torch_compile`` this is

@@ -305,6 +305,18 @@ def test_bfloat16_autocasts_the_networks_only() -> None:
     assert np.isfinite(out.actions).all() and np.isfinite(out.predicted_return)
 
 
+@pytest.mark.parametrize("native", [False, True])
+def test_bfloat16_without_native_support_is_warned_about(native, monkeypatch, caplog) -> None:
+    # emulated bf16 planned 10 times slower than float32 on an AVX2-only CPU
+    from rthcp_core import planner as planner_module
+    monkeypatch.setattr(planner_module, "native_bfloat16", lambda: native)
+    targets = [0.0] * 7
+    with caplog.at_level("WARNING", logger="rthcp_core.planner"):
+        HybridPlanner(ClockModel(targets), ToyAgent(OracleActor(targets)),
+                      eager(dtype="bfloat16"), TASK, 0)
+    assert ("without native bf16" in caplog.text) is not native
+
+
 def test_set_networks_swaps_what_the_next_plan_uses() -> None:
     a_targets, b_targets = [0.8] * 10, [-0.8] * 10
     cfg = eager(population=100, policy_samples=10, iterations=1, horizon=5,
