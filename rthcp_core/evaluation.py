@@ -145,6 +145,7 @@ def _serve(commands: Connection, answers: Connection) -> None:
     try:
         config_dict, delay_steps, plan_times_s = commands.recv()
         evaluator = Evaluator(from_dict(RunConfig, config_dict), delay_steps, plan_times_s)
+        answers.send(("ready", None, 0.0))
         while (job := commands.recv()) is not None:
             cpu0 = time.process_time()
             outcomes = evaluator.run(job["weights"], job["episodes"], job["seed"])
@@ -162,10 +163,12 @@ class BackgroundEvaluations:
     multiprocessing child: those re-run the caller's main script, and a script calling
     ``train()`` without a ``__main__`` guard would start training again inside it.
 
-    ``finished(wait_before_step=s)`` blocks until every job of a step before ``s`` is done:
-    a checkpoint is written only once the rows it should hold exist, so a resumed run
-    misses none (an evaluation at the checkpoint's own step is redone at the resume, with
-    the same weights and seed, if it had not finished).
+    A job is sent only to a worker that waits for one (it said "ready", or answered the
+    job before), so the training never blocks on a full pipe while the worker starts up
+    or plays episodes. ``finished(wait_before_step=s)`` blocks until every job of a step
+    before ``s`` is done: a checkpoint is written only once the rows it should hold exist,
+    so a resumed run misses none (an evaluation at the checkpoint's own step is redone at
+    the resume, with the same weights and seed, if it had not finished).
     """
 
     def __init__(self, config: RunConfig, delay_steps: int, plan_times_s: list[float]):
@@ -182,13 +185,15 @@ class BackgroundEvaluations:
         os.close(answer_write)
         self._commands = Connection(command_write, readable=False)
         self._answers = Connection(answer_read, writable=False)
-        self._queue: deque[EvaluationJob] = deque()   # sent, result not read yet
-        self.cpu_s = 0.0                               # the worker's CPU time on jobs
+        self._queue: deque[EvaluationJob] = deque()   # submitted, no answer read yet
+        self._sent = 0                # of those, sent to the worker (the first, or none)
+        self._worker_waits = False    # the worker is idle, waiting for a job
+        self.cpu_s = 0.0              # the worker's CPU time on jobs
         self._send((to_dict(config), delay_steps, list(plan_times_s)))
 
     def submit(self, job: EvaluationJob) -> None:
-        self._send({"weights": job.weights, "episodes": job.episodes, "seed": job.seed})
         self._queue.append(job)
+        self._hand_out()
 
     def pending(self) -> int:
         return len(self._queue)
@@ -199,8 +204,20 @@ class BackgroundEvaluations:
             must_wait = wait_before_step is not None and self._queue[0].step < wait_before_step
             if not must_wait and not self._answers.poll():
                 break
-            done.append((self._queue.popleft(), self._receive()))
+            outcomes = self._receive()
+            self._worker_waits = True
+            if outcomes is not None:               # else the worker's "ready"
+                done.append((self._queue.popleft(), outcomes))
+                self._sent -= 1
+            self._hand_out()
         return done
+
+    def _hand_out(self) -> None:
+        if self._worker_waits and len(self._queue) > self._sent:
+            job = self._queue[self._sent]
+            self._send({"weights": job.weights, "episodes": job.episodes, "seed": job.seed})
+            self._sent += 1
+            self._worker_waits = False
 
     def close(self) -> None:
         """Stop the worker (after the job it is on, or at once if it does not stop)."""
@@ -223,7 +240,8 @@ class BackgroundEvaluations:
             raise EvaluationFailed(f"the evaluation worker is gone ({err}; exit code "
                                    f"{self._process.poll()})") from None
 
-    def _receive(self) -> list[EpisodeOutcome]:
+    def _receive(self) -> list[EpisodeOutcome] | None:
+        """A job's outcomes, or None for the worker's "ready" once it is built."""
         try:
             kind, payload, cpu_s = self._answers.recv()
         except (EOFError, OSError):
