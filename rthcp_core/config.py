@@ -273,8 +273,8 @@ class ScheduleConfig:
     checkpoint_every: int = 5000         # headless only (ROS: ignored): checkpoint every N steps
     stop_return: float = 0.0  # headless only (ROS: ignored): stop at this eval return (0 = never)
     background_eval: bool = True         # headless only (ROS: ignored): evaluate in a
-                                         # second process beside the training (the rows
-                                         # in line gives); in line when stop_return is set
+                                         # second process beside the training (the same
+                                         # rows as in line); in line when stop_return is set
 
     def __post_init__(self) -> None:
         _positive(self, "total_steps", "updates_per_step", "model_fit_every", "eval_every",
