@@ -31,7 +31,7 @@ from rthcp_core.config import RunConfig, from_dict, to_dict
 from rthcp_core.controllers import (EXPLORATION_SEED_OFFSET, PLANNER_SEED_OFFSET,
                                     make_controller)
 from rthcp_core.model import make_model
-from rthcp_core.runner import DelayMDPRunner, EpisodeResult, empirical_inference_time
+from rthcp_core.runner import EpisodeResult, make_runner
 from rthcp_core.td3 import TD3Agent
 from rthcp_core.twin import make_env
 
@@ -102,11 +102,8 @@ def run_episodes(config: RunConfig, controller, delay_steps: int, plan_times_s: 
                  env, episodes: int, seed: int) -> list[EpisodeResult]:
     """``episodes`` noise-free episodes from twin seeds ``seed``, ``seed + 1``, ...; with
     inference jitter, T_i is drawn from ``plan_times_s`` by a stream seeded with ``seed``."""
-    sampler = None
-    if config.inference_jitter and plan_times_s:
-        sampler = empirical_inference_time(plan_times_s, np.random.default_rng(seed))
-    runner = DelayMDPRunner(env, controller, delay_steps, config.task.period_s,
-                            inference_time=sampler)
+    runner = make_runner(env, controller, delay_steps, config.task.period_s,
+                         plan_times_s if config.inference_jitter else None, seed)
     return [runner.run_episode(explore=False, seed=seed + i) for i in range(episodes)]
 
 
@@ -126,9 +123,6 @@ class InlineEvaluations:
         """The (job, outcomes) pairs done since the last call, in submission order."""
         done, self._done = list(self._done), deque()
         return done
-
-    def pending(self) -> int:
-        return 0
 
     def close(self) -> None:
         pass

@@ -123,6 +123,16 @@ class DelayMDPRunner:
             rewards=np.asarray(rewards))
 
 
+def make_runner(env, controller: Controller, delay_steps: int, period_s: float,
+                jitter_samples_s=None, seed: int = 0) -> DelayMDPRunner:
+    """A runner whose T_i is drawn from ``jitter_samples_s`` by a stream seeded with
+    ``seed`` (no samples: every plan on time, d ticks after its decision)."""
+    sampler = None
+    if jitter_samples_s is not None and len(jitter_samples_s):
+        sampler = empirical_inference_time(jitter_samples_s, np.random.default_rng(seed))
+    return DelayMDPRunner(env, controller, delay_steps, period_s, inference_time=sampler)
+
+
 def empirical_inference_time(samples_s, rng: np.random.Generator) -> Callable[[], float]:
     """Draw T_i from measured samples (with replacement): jitter as it was measured."""
     samples = np.asarray(samples_s, dtype=float)

@@ -27,7 +27,7 @@ from rthcp_core.evaluation import EvaluationJob, make_evaluations, run_episodes,
 from rthcp_core.metrics import episode_metrics, report_json, summarise
 from rthcp_core.planner import HybridPlanner
 from rthcp_core.plots import learning_curve, trajectory
-from rthcp_core.runner import DelayMDPRunner, empirical_inference_time
+from rthcp_core.runner import make_runner
 from rthcp_core.schedule import Learner, config_differences
 from rthcp_core.task import episode_seed
 from rthcp_core.twin import make_env
@@ -93,14 +93,6 @@ def build_agent(config: RunConfig, learner: Learner | None = None) -> Agent:
     return Agent(learner, controller, planner, delay, times, step_ref)
 
 
-def make_runner(config: RunConfig, agent: Agent, env, seed: int) -> DelayMDPRunner:
-    sampler = None
-    if config.inference_jitter and agent.plan_times_s:
-        sampler = empirical_inference_time(agent.plan_times_s, np.random.default_rng(seed))
-    return DelayMDPRunner(env, agent.controller, agent.delay_steps, config.task.period_s,
-                          inference_time=sampler)
-
-
 def evaluate_episodes(config: RunConfig, agent: Agent, episodes: int, seed: int) -> list:
     """Episodes without exploration noise on a separately seeded twin."""
     return run_episodes(config, agent.controller, agent.delay_steps, agent.plan_times_s,
@@ -150,7 +142,9 @@ def train(config: RunConfig, output_dir: str | Path, progress: bool = True,
         agent.set_random_state(agent_random)
     sched = config.schedule
     env = make_env(config)
-    runner = make_runner(config, agent, env, config.seed + 10)
+    runner = make_runner(env, agent.controller, agent.delay_steps, config.task.period_s,
+                         agent.plan_times_s if config.inference_jitter else None,
+                         config.seed + 10)
     # evaluations and checkpoints at multiples of their period: episodes end where they
     # end, and counting from the actual step would push every later one back
     next_eval = _next_multiple(rows[-1]["step"], sched.eval_every) if rows else 0

@@ -6,7 +6,7 @@ import pytest
 
 from rthcp_core import task as task_fn
 from rthcp_core.config import TaskConfig, TwinConfig
-from rthcp_core.runner import DelayMDPRunner, empirical_inference_time
+from rthcp_core.runner import DelayMDPRunner, empirical_inference_time, make_runner
 from rthcp_core.twin import FurutaTwinEnv
 from rthcp_core.validation import InvalidInput
 
@@ -104,6 +104,16 @@ def test_empirical_inference_time_draws_measured_values():
     assert {draw() for _ in range(50)} == {0.01, 0.02}
     with pytest.raises(ValueError, match="empty"):
         empirical_inference_time([], rng)
+
+
+def test_make_runner_plays_measured_jitter_only_when_given_samples():
+    env = FurutaTwinEnv(TASK, twin=TwinConfig.ideal())
+    late = make_runner(env, CodedController(), 1, TASK.period_s, [0.15], seed=0)
+    assert late.run_episode(explore=False, seed=0).gaps > 0     # 7.5 periods, H^p = 5
+    for samples in (None, []):
+        on_time = make_runner(env, CodedController(), 1, TASK.period_s, samples, seed=0)
+        result = on_time.run_episode(explore=False, seed=0)
+        assert result.gaps == 0 and result.late_plans == 0
 
 
 def test_each_episode_resets_the_controller():
