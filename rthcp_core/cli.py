@@ -59,7 +59,8 @@ def cmd_evaluate(args) -> int:
     # an evaluation under another d goes beside the run's own, which `compare` reads
     default = "evaluation" if args.delay is None else f"evaluation_d{args.delay}"
     out = Path(args.output or run_dir / default)
-    report = evaluate(args.checkpoint, args.episodes, out, delay_steps=args.delay)
+    report = evaluate(args.checkpoint, args.episodes, out, delay_steps=args.delay,
+                      worker=False if args.in_process else None)
     print(report_json({k: v for k, v in report.items() if k != "per_episode"}))
     print(f"trajectory plot: {out / 'trajectory.png'}")
     return 0
@@ -170,6 +171,9 @@ def build_parser() -> argparse.ArgumentParser:
                    help="run the policy under d = D instead of the d it trained with "
                         "(output then defaults to <run>/evaluation_d<D>)")
     p.add_argument("--output", help="output directory (default <run>/evaluation)")
+    p.add_argument("--in-process", action="store_true",
+                   help="play every episode in this process (by default, with 2 CPUs or "
+                        "more, a second process plays half of them: same episodes, faster)")
     p.set_defaults(func=cmd_evaluate)
 
     p = sub.add_parser("compare", help="runs side by side: steps to 300, final policies",

@@ -1,11 +1,13 @@
 """Evaluation episodes of a training run, in line or in a second process beside it.
 
-An evaluation is a function of the weights it is given and its seed alone: it plans with
-a controller of its own, whose sampling restarts from the run's planner seed each time (as
-a freshly loaded checkpoint's does in ``rthcp evaluate``). The training's random streams
-never see it, so an evaluation run in a worker process, on the core the single-threaded
-training leaves idle, writes the rows an evaluation in line writes, and the training goes
-on exactly as it would have.
+Each evaluation episode is a function of the weights and of its own seed alone: before it
+starts, the planner's sampling and the T_i draws restart from streams keyed by the run's
+seed and the episode's (``play_episodes``). The training's random streams never see it,
+so an evaluation run in a worker process, on the core the single-threaded training leaves
+idle, writes the rows an evaluation in line writes, and the training goes on exactly as it
+would have. And the episodes of one evaluation can be shared out: where this process has
+nothing else to do (the run's final evaluation, ``rthcp evaluate``), it plays half of
+them while the worker plays the other half.
 
 Why a process: on 2 cores the noise-free episodes are a third of a 20k-step run's wall
 time (25,000 plans), and they need nothing from the training but a copy of the weights.
@@ -22,7 +24,7 @@ from collections import deque
 from dataclasses import dataclass
 from multiprocessing.connection import Connection
 from pathlib import Path
-from typing import Any
+from typing import Any, Callable
 
 import numpy as np
 import torch
@@ -38,13 +40,11 @@ from rthcp_core.twin import make_env
 #: the agent's networks an evaluation plans with (the targets and optimisers stay behind)
 _EVALUATED_NETS = ("actor", "critic1", "critic2")
 
+#: keys that set the streams of an evaluation episode apart from each other
+_PLANNER_STREAM, _JITTER_STREAM = 0, 1
 
-@dataclass(frozen=True)
-class EpisodeOutcome:
-    """What an evaluation row needs of one episode."""
-    episode_return: float
-    gaps: int
-    late_plans: int
+#: plays evaluation episodes (indices into the evaluation) in this process, returning them
+PlayHere = Callable[[range], list[EpisodeResult]]
 
 
 @dataclass
@@ -57,6 +57,41 @@ class EvaluationJob:
     episodes: int
     seed: int
     weights: bytes
+
+
+def worker_share(episodes: int) -> range:
+    """The episodes the worker plays when this process plays the rest (the first half:
+    the worker is the one that may still be busy, or starting up)."""
+    return range(episodes // 2)
+
+
+def _stream_seed(*keys: int) -> int:
+    return int(np.random.SeedSequence([int(k) for k in keys]).generate_state(1)[0])
+
+
+def play_episodes(config: RunConfig, controller, delay_steps: int, plan_times_s: list[float],
+                  env, seed: int, episodes: range) -> list[EpisodeResult]:
+    """Noise-free episodes ``seed + i`` for ``i`` in ``episodes``, on twin seed ``seed + i``.
+
+    The controller's streams are reseeded from (run seed, episode seed) before each one,
+    and with inference jitter T_i is drawn by a stream keyed the same way, so an episode
+    is the same whichever controller with these weights plays it, in whichever process,
+    and whatever was played before it. The caller keeps what the controller's streams
+    held before, where it still needs them.
+    """
+    jitter = plan_times_s if config.inference_jitter else None
+    results = []
+    for i in episodes:
+        episode_seed = seed + i
+        controller.rng = np.random.default_rng(
+            [config.seed + EXPLORATION_SEED_OFFSET, episode_seed])
+        if controller.planner is not None:
+            controller.planner.generator.manual_seed(_stream_seed(
+                config.seed + PLANNER_SEED_OFFSET, episode_seed, _PLANNER_STREAM))
+        runner = make_runner(env, controller, delay_steps, config.task.period_s, jitter,
+                             _stream_seed(episode_seed, _JITTER_STREAM))
+        results.append(runner.run_episode(explore=False, seed=episode_seed))
+    return results
 
 
 def snapshot_weights(model: torch.nn.Module, agent: TD3Agent) -> bytes:
@@ -82,29 +117,14 @@ class Evaluator:
                                           training_step=lambda: 0)
         self.controller.warmup(delay_steps)
 
-    def run(self, weights: bytes, episodes: int, seed: int) -> list[EpisodeOutcome]:
+    def run(self, weights: bytes, episodes: range, seed: int) -> list[EpisodeResult]:
         state = torch.load(io.BytesIO(weights), weights_only=True)
         self.model.load_state_dict(state["model"])
         for name in _EVALUATED_NETS:
             getattr(self.agent, name).load_state_dict(state["agent"][name])
         self.controller.set_networks(self.model, self.agent)
-        # every evaluation starts the streams where a freshly built controller has them
-        self.controller.rng = np.random.default_rng(self.config.seed + EXPLORATION_SEED_OFFSET)
-        if self.controller.planner is not None:
-            self.controller.planner.generator.manual_seed(self.config.seed
-                                                          + PLANNER_SEED_OFFSET)
-        results = run_episodes(self.config, self.controller, self.delay_steps,
-                               self.plan_times_s, make_env(self.config), episodes, seed)
-        return [EpisodeOutcome(r.episode_return, r.gaps, r.late_plans) for r in results]
-
-
-def run_episodes(config: RunConfig, controller, delay_steps: int, plan_times_s: list[float],
-                 env, episodes: int, seed: int) -> list[EpisodeResult]:
-    """``episodes`` noise-free episodes from twin seeds ``seed``, ``seed + 1``, ...; with
-    inference jitter, T_i is drawn from ``plan_times_s`` by a stream seeded with ``seed``."""
-    runner = make_runner(env, controller, delay_steps, config.task.period_s,
-                         plan_times_s if config.inference_jitter else None, seed)
-    return [runner.run_episode(explore=False, seed=seed + i) for i in range(episodes)]
+        return play_episodes(self.config, self.controller, self.delay_steps,
+                             self.plan_times_s, make_env(self.config), seed, episodes)
 
 
 class InlineEvaluations:
@@ -116,11 +136,13 @@ class InlineEvaluations:
         self._done: deque = deque()
         self.cpu_s = 0.0          # counted in the training process's own CPU time
 
-    def submit(self, job: EvaluationJob) -> None:
-        self._done.append((job, self._evaluator.run(job.weights, job.episodes, job.seed)))
+    def submit(self, job: EvaluationJob, play_here: PlayHere | None = None) -> None:
+        """Plays the whole evaluation here, now (``play_here`` is not needed)."""
+        self._done.append((job, self._evaluator.run(job.weights, range(job.episodes),
+                                                    job.seed)))
 
     def finished(self, wait_before_step: int | None = None) -> list:
-        """The (job, outcomes) pairs done since the last call, in submission order."""
+        """The (job, episodes) pairs done since the last call, in submission order."""
         done, self._done = list(self._done), deque()
         return done
 
@@ -142,8 +164,8 @@ def _serve(commands: Connection, answers: Connection) -> None:
         answers.send(("ready", None, 0.0))
         while (job := commands.recv()) is not None:
             cpu0 = time.process_time()
-            outcomes = evaluator.run(job["weights"], job["episodes"], job["seed"])
-            answers.send(("done", outcomes, time.process_time() - cpu0))
+            results = evaluator.run(job["weights"], range(*job["episodes"]), job["seed"])
+            answers.send(("done", results, time.process_time() - cpu0))
     except (EOFError, KeyboardInterrupt):
         pass                                   # the training process went away
     except Exception:                          # noqa: BLE001 - reported to the trainer
@@ -179,15 +201,23 @@ class BackgroundEvaluations:
         os.close(answer_write)
         self._commands = Connection(command_write, readable=False)
         self._answers = Connection(answer_read, writable=False)
-        self._queue: deque[EvaluationJob] = deque()   # submitted, no answer read yet
+        # submitted, no answer read yet: (job, the worker's share, what was played here)
+        self._queue: deque[tuple[EvaluationJob, range, list[EpisodeResult]]] = deque()
         self._sent = 0                # of those, sent to the worker (the first, or none)
         self._worker_waits = False    # the worker is idle, waiting for a job
         self.cpu_s = 0.0              # the worker's CPU time on jobs
         self._send((to_dict(config), delay_steps, list(plan_times_s)))
 
-    def submit(self, job: EvaluationJob) -> None:
-        self._queue.append(job)
+    def submit(self, job: EvaluationJob, play_here: PlayHere | None = None) -> None:
+        """Queue ``job`` for the worker. With ``play_here`` (this process is free: the
+        run's final evaluation), the worker gets ``worker_share`` of the episodes and
+        ``play_here`` plays the rest at once; the row waits for both, in episode order."""
+        share = range(job.episodes) if play_here is None else worker_share(job.episodes)
+        played_here: list[EpisodeResult] = []
+        self._queue.append((job, share, played_here))
         self._hand_out()
+        if play_here is not None:
+            played_here.extend(play_here(range(share.stop, job.episodes)))
 
     def pending(self) -> int:
         return len(self._queue)
@@ -195,21 +225,24 @@ class BackgroundEvaluations:
     def finished(self, wait_before_step: int | None = None) -> list:
         done = []
         while self._queue:
-            must_wait = wait_before_step is not None and self._queue[0].step < wait_before_step
+            must_wait = (wait_before_step is not None
+                         and self._queue[0][0].step < wait_before_step)
             if not must_wait and not self._answers.poll():
                 break
-            outcomes = self._receive()
+            results = self._receive()
             self._worker_waits = True
-            if outcomes is not None:               # else the worker's "ready"
-                done.append((self._queue.popleft(), outcomes))
+            if results is not None:                # else the worker's "ready"
+                job, _, played_here = self._queue.popleft()
+                done.append((job, results + played_here))
                 self._sent -= 1
             self._hand_out()
         return done
 
     def _hand_out(self) -> None:
         if self._worker_waits and len(self._queue) > self._sent:
-            job = self._queue[self._sent]
-            self._send({"weights": job.weights, "episodes": job.episodes, "seed": job.seed})
+            job, share, _ = self._queue[self._sent]
+            self._send({"weights": job.weights, "episodes": (share.start, share.stop),
+                        "seed": job.seed})
             self._sent += 1
             self._worker_waits = False
 
@@ -234,8 +267,8 @@ class BackgroundEvaluations:
             raise EvaluationFailed(f"the evaluation worker is gone ({err}; exit code "
                                    f"{self._process.poll()})") from None
 
-    def _receive(self) -> list[EpisodeOutcome] | None:
-        """A job's outcomes, or None for the worker's "ready" once it is built."""
+    def _receive(self) -> list[EpisodeResult] | None:
+        """A job's episodes, or None for the worker's "ready" once it is built."""
         try:
             kind, payload, cpu_s = self._answers.recv()
         except (EOFError, OSError):
@@ -245,6 +278,21 @@ class BackgroundEvaluations:
             raise EvaluationFailed(f"evaluation failed in the worker:\n{payload}")
         self.cpu_s += cpu_s
         return payload
+
+
+def evaluate_beside(config: RunConfig, delay_steps: int, plan_times_s: list[float],
+                    weights: bytes, seed: int, episodes: int,
+                    play_here: PlayHere) -> list[EpisodeResult]:
+    """One evaluation shared between a worker, which starts now, and ``play_here``."""
+    evaluations = BackgroundEvaluations(config, delay_steps, plan_times_s)
+    try:
+        evaluations.submit(EvaluationJob(step=0, episodes_trained=0, wall_s=0.0,
+                                         train_return=float("nan"), episodes=episodes,
+                                         seed=seed, weights=weights), play_here)
+        [(_, results)] = evaluations.finished(wait_before_step=1)
+    finally:
+        evaluations.close()
+    return results
 
 
 def make_evaluations(config: RunConfig, delay_steps: int, plan_times_s: list[float]):

@@ -9,11 +9,13 @@ from __future__ import annotations
 import csv
 import logging
 import math
+import os
 import shutil
 import time
 import dataclasses
 from dataclasses import dataclass
 from pathlib import Path
+from typing import Callable
 
 import numpy as np
 import torch
@@ -23,7 +25,8 @@ from rthcp_core.calibrate import calibrated_delay, decision_times
 from rthcp_core.checkpoint import latest_checkpoint, load_checkpoint, save_checkpoint
 from rthcp_core.config import ConfigError, RunConfig, from_dict, to_dict
 from rthcp_core.controllers import make_controller
-from rthcp_core.evaluation import EvaluationJob, make_evaluations, run_episodes, snapshot_weights
+from rthcp_core.evaluation import (EvaluationJob, evaluate_beside, make_evaluations,
+                                   play_episodes, snapshot_weights)
 from rthcp_core.metrics import episode_metrics, report_json, summarise
 from rthcp_core.planner import HybridPlanner
 from rthcp_core.plots import learning_curve, trajectory
@@ -93,10 +96,29 @@ def build_agent(config: RunConfig, learner: Learner | None = None) -> Agent:
     return Agent(learner, controller, planner, delay, times, step_ref)
 
 
-def evaluate_episodes(config: RunConfig, agent: Agent, episodes: int, seed: int) -> list:
-    """Episodes without exploration noise on a separately seeded twin."""
-    return run_episodes(config, agent.controller, agent.delay_steps, agent.plan_times_s,
-                        make_env(config), episodes, seed)
+def play_here(config: RunConfig, agent: Agent, seed: int) -> Callable[[range], list]:
+    """Evaluation episodes ``seed + i`` played by the run's own controller; the streams
+    the training draws from are put back afterwards, so a checkpoint written next holds
+    what it would hold had a worker played them."""
+    def play(episodes: range) -> list:
+        saved = agent.random_state()
+        try:
+            return play_episodes(config, agent.controller, agent.delay_steps,
+                                 agent.plan_times_s, make_env(config), seed, episodes)
+        finally:
+            agent.set_random_state(saved)
+    return play
+
+
+def evaluate_episodes(config: RunConfig, agent: Agent, episodes: int, seed: int,
+                      worker: bool = False) -> list:
+    """Episodes without exploration noise on a separately seeded twin; with ``worker``, a
+    second process plays the first half of them meanwhile (the same episodes either way)."""
+    if not worker or episodes < 2:
+        return play_here(config, agent, seed)(range(episodes))
+    weights = snapshot_weights(agent.learner.model, agent.learner.agent)
+    return evaluate_beside(config, agent.delay_steps, agent.plan_times_s, weights, seed,
+                           episodes, play_here(config, agent, seed))
 
 
 def _row(job: EvaluationJob, results, delay) -> dict:
@@ -185,11 +207,13 @@ def train(config: RunConfig, output_dir: str | Path, progress: bool = True,
             # with final_eval_episodes episodes
             if step >= next_eval or (finished and submitted and last_evaluated != step):
                 episodes = sched.final_eval_episodes if finished else sched.eval_episodes
+                eval_seed = 10_000 + 97 * submitted
+                # at the end this process is free: it plays part of the final evaluation
                 evaluations.submit(EvaluationJob(
                     step=step, episodes_trained=episode, wall_s=time.perf_counter() - t0,
-                    train_return=train_return, episodes=episodes,
-                    seed=10_000 + 97 * submitted,
-                    weights=snapshot_weights(learner.model, learner.agent)))
+                    train_return=train_return, episodes=episodes, seed=eval_seed,
+                    weights=snapshot_weights(learner.model, learner.agent)),
+                    play_here(config, agent, eval_seed) if finished else None)
                 submitted += 1
                 last_evaluated = step
                 next_eval = _next_multiple(step, sched.eval_every)
@@ -319,12 +343,14 @@ def load_policy(checkpoint: str | Path) -> tuple[RunConfig, Learner]:
 
 
 def evaluate(checkpoint: str | Path, episodes: int, output_dir: str | Path,
-             seed: int = EVALUATION_SEED, delay_steps: int | None = None) -> dict:
+             seed: int = EVALUATION_SEED, delay_steps: int | None = None,
+             worker: bool | None = None) -> dict:
     """Return, swing-up time and rotor deviation over N episodes (Table II) + a trajectory.
 
     The policy runs under the d it trained with, or under ``delay_steps`` where given: a
     policy trained at one d judged at another tells what it learned from what the delay
-    does to it.
+    does to it. A second process plays half of the episodes (``worker``; by default where
+    this process may use 2 CPUs or more): the same episodes, in about half the time.
     """
     if delay_steps is not None and (isinstance(delay_steps, bool)
                                     or not isinstance(delay_steps, int) or delay_steps < 1):
@@ -335,7 +361,9 @@ def evaluate(checkpoint: str | Path, episodes: int, output_dir: str | Path,
     if delay_steps is not None:
         config = dataclasses.replace(config, delay_steps=delay_steps)
     agent = build_agent(config, learner)
-    results = evaluate_episodes(config, agent, episodes, seed)
+    if worker is None:
+        worker = len(os.sched_getaffinity(0)) >= 2
+    results = evaluate_episodes(config, agent, episodes, seed, worker)
     per_episode = [dict(episode_metrics(r.states, config.task.period_s),
                         episode_return=r.episode_return, gaps=r.gaps) for r in results]
     out = Path(output_dir)

@@ -1,5 +1,6 @@
 """Evaluations beside the training: the same rows and the same training as in line; a
-worker that fails is reported with its reason; a resumed run still repeats the whole one."""
+worker that fails is reported with its reason; a resumed run still repeats the whole one;
+an evaluation shared between the worker and this process plays the same episodes."""
 import csv
 import dataclasses
 import shutil
@@ -10,8 +11,8 @@ import torch
 from rthcp_core.checkpoint import latest_checkpoint, load_checkpoint
 from rthcp_core.config import RunConfig, ScheduleConfig
 from rthcp_core.evaluation import (BackgroundEvaluations, EvaluationFailed, EvaluationJob,
-                                   Evaluator, InlineEvaluations, make_evaluations,
-                                   snapshot_weights)
+                                   Evaluator, InlineEvaluations, evaluate_beside,
+                                   make_evaluations, snapshot_weights, worker_share)
 from rthcp_core.schedule import Learner
 from rthcp_core.trainer import train
 from test_trainer import TINY_RTHCP
@@ -75,13 +76,39 @@ def _job(weights: bytes, step: int = 0) -> EvaluationJob:
                          episodes=1, seed=7, weights=weights)
 
 
-def test_an_evaluation_is_a_function_of_its_weights_and_seed():
+def _played(results):
+    """What an episode was: its return, its counts and every state and action."""
+    return [(r.episode_return, r.gaps, r.late_plans, r.states.tobytes(), r.actions.tobytes())
+            for r in results]
+
+
+def test_an_evaluation_episode_is_a_function_of_its_weights_and_seed_alone():
     learner = Learner(TINY_RTHCP)
     weights = snapshot_weights(learner.model, learner.agent)
     evaluator = Evaluator(TINY_RTHCP, delay_steps=1)
-    first = evaluator.run(weights, episodes=2, seed=5)
-    assert evaluator.run(weights, episodes=2, seed=5) == first
-    assert evaluator.run(weights, episodes=2, seed=6) != first
+    first = _played(evaluator.run(weights, range(3), seed=5))
+    assert _played(evaluator.run(weights, range(3), seed=5)) == first
+    assert _played(evaluator.run(weights, range(3), seed=6)) != first
+    # not what was played before it: episode 2 alone, or after a different episode
+    assert _played(evaluator.run(weights, range(2, 3), seed=5)) == first[2:]
+    assert _played(Evaluator(TINY_RTHCP, delay_steps=1).run(weights, range(1, 3), seed=5)) \
+        == first[1:]
+
+
+def test_an_evaluation_shared_with_the_worker_plays_the_same_episodes_in_order():
+    learner = Learner(TINY_RTHCP)
+    weights = snapshot_weights(learner.model, learner.agent)
+    here = Evaluator(TINY_RTHCP, delay_steps=1)
+    asked = []
+
+    def play_here(episodes):
+        asked.append(episodes)
+        return here.run(weights, episodes, seed=5)
+    shared = evaluate_beside(TINY_RTHCP, 1, [], weights, seed=5, episodes=5,
+                             play_here=play_here)
+    assert asked == [range(worker_share(5).stop, 5)] and worker_share(5) == range(2)
+    assert _played(shared) == _played(Evaluator(TINY_RTHCP, delay_steps=1)
+                                      .run(weights, range(5), seed=5))
 
 
 def test_a_failing_worker_is_reported_with_its_reason():
@@ -105,8 +132,8 @@ def test_the_worker_answers_in_order_and_only_waits_where_asked():
         assert [job.step for job, _ in done][:2] == [0, 100]
         done += evaluations.finished(wait_before_step=201)
         assert [job.step for job, _ in done] == [0, 100, 200] and evaluations.pending() == 0
-        inline = Evaluator(TINY_RTHCP, delay_steps=1).run(weights, episodes=1, seed=7)
-        assert all(outcomes == inline for _, outcomes in done)
+        inline = _played(Evaluator(TINY_RTHCP, delay_steps=1).run(weights, range(1), seed=7))
+        assert all(_played(results) == inline for _, results in done)
     finally:
         evaluations.close()
 

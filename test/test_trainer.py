@@ -85,6 +85,17 @@ def test_evaluate_reports_table_two_figures(smoke_run, tmp_path):
                parse_constant=lambda c: pytest.fail(f"non-strict JSON constant {c}"))
 
 
+def test_evaluate_with_a_worker_reports_what_it_reports_without(smoke_run, tmp_path):
+    """Half of the episodes in a second process: the same episodes, so the same report."""
+    out, _ = smoke_run
+    checkpoint = sorted((out / "checkpoints").glob("*.pt"))[-1]
+    evaluate(checkpoint, 3, tmp_path / "worker", worker=True)
+    evaluate(checkpoint, 3, tmp_path / "alone", worker=False)
+    reports = [json.loads((tmp_path / name / "evaluation.json").read_text())
+               for name in ("worker", "alone")]
+    assert reports[0] == reports[1] and len(reports[0]["per_episode"]) == 3
+
+
 def test_evaluate_runs_the_policy_under_another_d_where_asked(smoke_run, tmp_path, capsys):
     out, _ = smoke_run
     checkpoint = sorted((out / "checkpoints").glob("*.pt"))[-1]
@@ -311,7 +322,8 @@ def test_the_final_row_evaluates_final_eval_episodes_the_others_eval_episodes(tm
     config = dataclasses.replace(TINY, schedule=dataclasses.replace(
         TINY.schedule, total_steps=150, final_eval_episodes=3))
     train(config, tmp_path, progress=False)
-    assert asked == [1] * (len(_eval_steps(tmp_path)) - 1) + [3] and len(asked) >= 3
+    assert asked == [range(1)] * (len(_eval_steps(tmp_path)) - 1) + [range(3)] \
+        and len(asked) >= 3
 
 
 @pytest.mark.parametrize("config", [TINY, TINY_RTHCP], ids=["td3", "rthcp"])
