@@ -205,6 +205,7 @@ class BackgroundEvaluations:
         self._queue: deque[tuple[EvaluationJob, range, list[EpisodeResult]]] = deque()
         self._sent = 0                # of those, sent to the worker (the first, or none)
         self._worker_waits = False    # the worker is idle, waiting for a job
+        self._answered: list = []     # (job, episodes) read, not yet returned by finished()
         self.cpu_s = 0.0              # the worker's CPU time on jobs
         self._send((to_dict(config), delay_steps, list(plan_times_s)))
 
@@ -217,26 +218,31 @@ class BackgroundEvaluations:
         self._queue.append((job, share, played_here))
         self._hand_out()
         if play_here is not None:
+            # the worker should be on its share while this process plays: wait until it
+            # has it (it may be starting, or on the jobs before: their answers are kept)
+            while self._sent < len(self._queue):
+                self._take_answer()
             played_here.extend(play_here(range(share.stop, job.episodes)))
 
     def pending(self) -> int:
         return len(self._queue)
 
     def finished(self, wait_before_step: int | None = None) -> list:
-        done = []
-        while self._queue:
-            must_wait = (wait_before_step is not None
-                         and self._queue[0][0].step < wait_before_step)
-            if not must_wait and not self._answers.poll():
-                break
-            results = self._receive()
-            self._worker_waits = True
-            if results is not None:                # else the worker's "ready"
-                job, _, played_here = self._queue.popleft()
-                done.append((job, results + played_here))
-                self._sent -= 1
-            self._hand_out()
+        while self._queue and (self._answers.poll() or (
+                wait_before_step is not None and self._queue[0][0].step < wait_before_step)):
+            self._take_answer()
+        done, self._answered = self._answered, []
         return done
+
+    def _take_answer(self) -> None:
+        """Read the worker's next message (blocking) and give it its next job."""
+        results = self._receive()
+        self._worker_waits = True
+        if results is not None:                    # else the worker's "ready"
+            job, _, played_here = self._queue.popleft()
+            self._answered.append((job, results + played_here))
+            self._sent -= 1
+        self._hand_out()
 
     def _hand_out(self) -> None:
         if self._worker_waits and len(self._queue) > self._sent:

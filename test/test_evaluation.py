@@ -138,6 +138,27 @@ def test_the_worker_answers_in_order_and_only_waits_where_asked():
         evaluations.close()
 
 
+def test_the_worker_plays_its_share_while_this_process_plays_its_own():
+    """Its share is handed out before this process plays, even to a worker still
+    starting up (it was not: the worker sat idle until this process had played)."""
+    learner = Learner(TINY_RTHCP)
+    weights = snapshot_weights(learner.model, learner.agent)
+    evaluations = BackgroundEvaluations(TINY_RTHCP, delay_steps=1, plan_times_s=[])
+    handed_out = []
+
+    def play_here(episodes):
+        handed_out.append(evaluations._sent == evaluations.pending() == 1)
+        return Evaluator(TINY_RTHCP, delay_steps=1).run(weights, episodes, seed=7)
+    try:
+        evaluations.submit(dataclasses.replace(_job(weights), episodes=2), play_here)
+        assert handed_out == [True]
+        [(_, results)] = evaluations.finished(wait_before_step=1)
+        assert _played(results) == _played(Evaluator(TINY_RTHCP, delay_steps=1)
+                                           .run(weights, range(2), seed=7))
+    finally:
+        evaluations.close()
+
+
 def test_a_run_that_stops_at_a_return_evaluates_in_line():
     assert isinstance(make_evaluations(_with(TINY_RTHCP, stop_return=100.0), 1, []),
                       InlineEvaluations)
