@@ -286,11 +286,9 @@ class BackgroundEvaluations:
         return payload
 
 
-def evaluate_beside(config: RunConfig, delay_steps: int, plan_times_s: list[float],
-                    weights: bytes, seed: int, episodes: int,
-                    play_here: PlayHere) -> list[EpisodeResult]:
-    """One evaluation shared between a worker, which starts now, and ``play_here``."""
-    evaluations = BackgroundEvaluations(config, delay_steps, plan_times_s)
+def evaluate_beside(evaluations: BackgroundEvaluations, weights: bytes, seed: int,
+                    episodes: int, play_here: PlayHere) -> list[EpisodeResult]:
+    """One evaluation shared between a worker of its own (closed here) and ``play_here``."""
     try:
         evaluations.submit(EvaluationJob(step=0, episodes_trained=0, wall_s=0.0,
                                          train_return=float("nan"), episodes=episodes,

@@ -25,8 +25,8 @@ from rthcp_core.calibrate import calibrated_delay, decision_times
 from rthcp_core.checkpoint import latest_checkpoint, load_checkpoint, save_checkpoint
 from rthcp_core.config import ConfigError, RunConfig, from_dict, to_dict
 from rthcp_core.controllers import make_controller
-from rthcp_core.evaluation import (EvaluationJob, evaluate_beside, make_evaluations,
-                                   play_episodes, snapshot_weights)
+from rthcp_core.evaluation import (BackgroundEvaluations, EvaluationJob, evaluate_beside,
+                                   make_evaluations, play_episodes, snapshot_weights)
 from rthcp_core.metrics import episode_metrics, report_json, summarise
 from rthcp_core.planner import HybridPlanner
 from rthcp_core.plots import learning_curve, trajectory
@@ -111,14 +111,18 @@ def play_here(config: RunConfig, agent: Agent, seed: int) -> Callable[[range], l
 
 
 def evaluate_episodes(config: RunConfig, agent: Agent, episodes: int, seed: int,
-                      worker: bool = False) -> list:
-    """Episodes without exploration noise on a separately seeded twin; with ``worker``, a
-    second process plays the first half of them meanwhile (the same episodes either way)."""
-    if not worker or episodes < 2:
+                      worker: bool | BackgroundEvaluations = False) -> list:
+    """Episodes without exploration noise on a separately seeded twin; with ``worker`` (a
+    started one, or True to start it now), a second process plays the first half of them
+    meanwhile: the same episodes either way."""
+    if worker is False or episodes < 2:
+        if isinstance(worker, BackgroundEvaluations):
+            worker.close()
         return play_here(config, agent, seed)(range(episodes))
+    if worker is True:
+        worker = BackgroundEvaluations(config, agent.delay_steps, agent.plan_times_s)
     weights = snapshot_weights(agent.learner.model, agent.learner.agent)
-    return evaluate_beside(config, agent.delay_steps, agent.plan_times_s, weights, seed,
-                           episodes, play_here(config, agent, seed))
+    return evaluate_beside(worker, weights, seed, episodes, play_here(config, agent, seed))
 
 
 def _row(job: EvaluationJob, results, delay) -> dict:
@@ -360,9 +364,17 @@ def evaluate(checkpoint: str | Path, episodes: int, output_dir: str | Path,
     trained_delay = config.delay_steps
     if delay_steps is not None:
         config = dataclasses.replace(config, delay_steps=delay_steps)
-    agent = build_agent(config, learner)
     if worker is None:
         worker = len(os.sched_getaffinity(0)) >= 2
+    if worker and episodes >= 2 and config.delay_steps >= 1 and not config.inference_jitter:
+        # the worker needs nothing build_agent measures: it starts up beside it
+        worker = BackgroundEvaluations(config, config.delay_steps, [])
+    try:
+        agent = build_agent(config, learner)
+    except BaseException:
+        if isinstance(worker, BackgroundEvaluations):
+            worker.close()
+        raise
     results = evaluate_episodes(config, agent, episodes, seed, worker)
     per_episode = [dict(episode_metrics(r.states, config.task.period_s),
                         episode_return=r.episode_return, gaps=r.gaps) for r in results]

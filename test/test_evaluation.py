@@ -104,8 +104,8 @@ def test_an_evaluation_shared_with_the_worker_plays_the_same_episodes_in_order()
     def play_here(episodes):
         asked.append(episodes)
         return here.run(weights, episodes, seed=5)
-    shared = evaluate_beside(TINY_RTHCP, 1, [], weights, seed=5, episodes=5,
-                             play_here=play_here)
+    shared = evaluate_beside(BackgroundEvaluations(TINY_RTHCP, 1, []), weights, seed=5,
+                             episodes=5, play_here=play_here)
     assert asked == [range(worker_share(5).stop, 5)] and worker_share(5) == range(2)
     assert _played(shared) == _played(Evaluator(TINY_RTHCP, delay_steps=1)
                                       .run(weights, range(5), seed=5))
