@@ -111,16 +111,11 @@ def play_here(config: RunConfig, agent: Agent, seed: int) -> Callable[[range], l
 
 
 def evaluate_episodes(config: RunConfig, agent: Agent, episodes: int, seed: int,
-                      worker: bool | BackgroundEvaluations = False) -> list:
-    """Episodes without exploration noise on a separately seeded twin; with ``worker`` (a
-    started one, or True to start it now), a second process plays the first half of them
-    meanwhile: the same episodes either way."""
-    if worker is False or episodes < 2:
-        if isinstance(worker, BackgroundEvaluations):
-            worker.close()
+                      worker: BackgroundEvaluations | None = None) -> list:
+    """Episodes without exploration noise on a separately seeded twin; with a ``worker``
+    (started, closed here), it plays the first half of them meanwhile: the same episodes."""
+    if worker is None:
         return play_here(config, agent, seed)(range(episodes))
-    if worker is True:
-        worker = BackgroundEvaluations(config, agent.delay_steps, agent.plan_times_s)
     weights = snapshot_weights(agent.learner.model, agent.learner.agent)
     return evaluate_beside(worker, weights, seed, episodes, play_here(config, agent, seed))
 
@@ -366,16 +361,19 @@ def evaluate(checkpoint: str | Path, episodes: int, output_dir: str | Path,
         config = dataclasses.replace(config, delay_steps=delay_steps)
     if worker is None:
         worker = len(os.sched_getaffinity(0)) >= 2
+    process = None
     if worker and episodes >= 2 and config.delay_steps >= 1 and not config.inference_jitter:
-        # the worker needs nothing build_agent measures: it starts up beside it
-        worker = BackgroundEvaluations(config, config.delay_steps, [])
+        # it needs nothing build_agent measures, so it starts up beside it
+        process = BackgroundEvaluations(config, config.delay_steps, [])
     try:
         agent = build_agent(config, learner)
+        if worker and episodes >= 2 and process is None:
+            process = BackgroundEvaluations(config, agent.delay_steps, agent.plan_times_s)
     except BaseException:
-        if isinstance(worker, BackgroundEvaluations):
-            worker.close()
+        if process is not None:
+            process.close()
         raise
-    results = evaluate_episodes(config, agent, episodes, seed, worker)
+    results = evaluate_episodes(config, agent, episodes, seed, process)
     per_episode = [dict(episode_metrics(r.states, config.task.period_s),
                         episode_return=r.episode_return, gaps=r.gaps) for r in results]
     out = Path(output_dir)
