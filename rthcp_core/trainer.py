@@ -361,13 +361,14 @@ def evaluate(checkpoint: str | Path, episodes: int, output_dir: str | Path,
         config = dataclasses.replace(config, delay_steps=delay_steps)
     if worker is None:
         worker = len(os.sched_getaffinity(0)) >= 2
+    shared = worker and episodes >= 2
     process = None
-    if worker and episodes >= 2 and config.delay_steps >= 1 and not config.inference_jitter:
+    if shared and config.delay_steps >= 1 and not config.inference_jitter:
         # it needs nothing build_agent measures, so it starts up beside it
         process = BackgroundEvaluations(config, config.delay_steps, [])
     try:
         agent = build_agent(config, learner)
-        if worker and episodes >= 2 and process is None:
+        if shared and process is None:
             process = BackgroundEvaluations(config, agent.delay_steps, agent.plan_times_s)
     except BaseException:
         if process is not None:
