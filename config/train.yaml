@@ -69,7 +69,7 @@ td3:
   actor_lr: 0.001
   critic_lr: 0.001
   gamma: 0.99
-  tau: 0.005
+  tau: 0.01            # the paper's is 0.005 (README, "Target-network rate")
   policy_noise: 0.2
   noise_clip: 0.5
   policy_delay: 2

@@ -188,13 +188,15 @@ class ModelConfig:
 
 @dataclass
 class TD3Config:
-    """TD3 actor-critic (Fujimoto et al.), the paper's settings."""
+    """TD3 actor-critic (Fujimoto et al.), the paper's settings but ``tau``: twice the
+    paper's 0.005, so that the critics hold their long-run value within a 20k-step budget
+    (README, "Target-network rate")."""
 
     hidden_sizes: list[int] = field(default_factory=lambda: [400, 300])  # hidden layer widths
     actor_lr: float = 1e-3               # Adam step size of the actor
     critic_lr: float = 1e-3              # Adam step size of the two critics
     gamma: float = 0.99                  # discount per control period
-    tau: float = 0.005                   # Polyak rate of the target networks, per actor update
+    tau: float = 0.01                    # Polyak rate of the target networks, per actor update
     policy_noise: float = 0.2            # std of the target-policy smoothing noise (normalised)
     noise_clip: float = 0.5              # that smoothing noise is clipped to +-this
     policy_delay: int = 2                # critic updates per actor and target update

@@ -301,7 +301,8 @@ def test_evaluations_stay_at_multiples_of_eval_every_and_the_last_is_the_final_p
 def test_resuming_into_another_experiment_is_refused(tmp_path):
     from rthcp_core.config import ConfigError
     train(TINY, tmp_path, progress=False)
-    other = dataclasses.replace(TINY, seed=7, td3=dataclasses.replace(TINY.td3, tau=0.01))
+    other = dataclasses.replace(TINY, seed=7,
+                                td3=dataclasses.replace(TINY.td3, tau=TINY.td3.tau / 2))
     with pytest.raises(ConfigError, match=r"another run: seed = 0 there, 7 here; td3.tau"):
         train(other, tmp_path, progress=False)
     assert cli.main(["train", "--algorithm", "rthcp", "--steps", "400", "--delay", "1",
