@@ -189,7 +189,7 @@ class ModelConfig:
 @dataclass
 class TD3Config:
     """TD3 actor-critic (Fujimoto et al.), the paper's settings but ``tau``: twice the
-    paper's 0.005, so that the critics hold their long-run value within a 20k-step budget
+    paper's 0.005, so that the critics come near their long-run value within a 20k-step budget
     (README, "Target-network rate")."""
 
     hidden_sizes: list[int] = field(default_factory=lambda: [400, 300])  # hidden layer widths
