@@ -105,7 +105,7 @@ schedule:
   imagination_every: 1000
   imagination_rollouts: 256
   imagination_horizon: 10
-  imagination_updates: 500
+  imagination_updates: 1000   # the paper gives no count (README, "Imagined updates")
   eval_every: 2500
   eval_episodes: 5
   final_eval_episodes: 10

@@ -268,7 +268,7 @@ class ScheduleConfig:
     imagination_every: int = 1000        # refine pi on imagined rollouts every this many steps
     imagination_rollouts: int = 256      # start states drawn from real data
     imagination_horizon: int = 10        # model steps of each imagined rollout
-    imagination_updates: int = 500       # TD3 updates on imagined data per refinement
+    imagination_updates: int = 1000      # TD3 updates on imagined data per refinement
     eval_every: int = 2500               # headless only (ROS: ignored): evaluate every N steps
     eval_episodes: int = 5               # headless only (ROS: ignored): episodes per evaluation
     final_eval_episodes: int = 10        # headless only (ROS: ignored): last evaluation's episodes
