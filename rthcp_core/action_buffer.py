@@ -19,7 +19,7 @@ Ordering rules (d-step MPC, paper Sec. IV-A):
 Threading: every public method takes one uncontended ``threading.Lock`` (tens of
 nanoseconds), so pop and submit may run from different threads (an rclpy
 MultiThreadedExecutor as well as the single-threaded one). No method blocks on anything
-else or allocates beyond the plan it stores.
+else; pop and submit allocate nothing beyond the plan stored.
 """
 from __future__ import annotations
 
@@ -100,6 +100,7 @@ class ActionBuffer:
         self._lock = threading.Lock()
         self._ticks: deque[int] = deque()  # queued ticks, strictly ascending
         self._actions: dict[int, float] = {}  # tick -> action, same keys as _ticks
+        self._plan_of: dict[int, int] = {}  # tick -> id of the plan it came from, same keys
         self._newest_plan_id: int | None = None
         self._next_tick: int | None = None  # first tick not yet popped
         self._played_ticks: deque[int] = deque(maxlen=history_len)  # last popped ticks
@@ -141,6 +142,7 @@ class ActionBuffer:
             while self._ticks and self._ticks[-1] >= start_tick:
                 tick = self._ticks.pop()
                 del self._actions[tick]
+                del self._plan_of[tick]
                 superseded = superseded or tick >= now
             first_kept = max(0, now - start_tick)
             dropped = min(first_kept, len(values))
@@ -151,6 +153,7 @@ class ActionBuffer:
                 tick = start_tick + first_kept + offset
                 self._ticks.append(tick)
                 self._actions[tick] = action
+                self._plan_of[tick] = plan_id
 
             stats = self._stats
             stats.accepted_plans += 1
@@ -210,10 +213,12 @@ class ActionBuffer:
             self._next_tick = tick + 1
             ticks, actions = self._ticks, self._actions
             while ticks and ticks[0] < tick:
-                del actions[ticks.popleft()]
+                expired = ticks.popleft()
+                del actions[expired], self._plan_of[expired]
                 self._stats.expired_actions += 1
             if ticks and ticks[0] == tick:
                 ticks.popleft()
+                del self._plan_of[tick]
                 action, from_plan = actions.pop(tick), True
                 self._stats.played_actions += 1
             else:
@@ -242,11 +247,28 @@ class ActionBuffer:
         """First tick not yet popped (None before the first pop)."""
         return self._next_tick
 
+    def drop_plans_before(self, plan_id: int) -> int:
+        """Forget the queued actions of plans older than ``plan_id``; returns how many.
+
+        For a new episode whose start became known only after some of its plans were
+        queued: those stay, the previous episode's go. Plan order and tick position stay
+        too, unlike ``reset``.
+        """
+        plan_id = _as_int("plan_id", plan_id)
+        with self._lock:
+            old = [tick for tick in self._ticks if self._plan_of[tick] < plan_id]
+            for tick in old:
+                del self._actions[tick], self._plan_of[tick]
+            if old:
+                self._ticks = deque(tick for tick in self._ticks if tick in self._actions)
+            return len(old)
+
     def reset(self, clear_stats: bool = True) -> None:
         """Forget queued actions, plan order and tick position (new episode, ticks restart)."""
         with self._lock:
             self._ticks.clear()
             self._actions.clear()
+            self._plan_of.clear()
             self._newest_plan_id = None
             self._next_tick = None
             self._played_ticks.clear()

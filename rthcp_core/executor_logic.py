@@ -126,15 +126,19 @@ class ExecutorLogic:
         """An ``rthcp_core.messages.EpisodeEvent``; False when it was a duplicate or older."""
         applied, start_tick = self.episodes.on_event(event)
         if start_tick is not None:      # a late record: the planner decides at the next tick
-            self._begin_episode(self.tick + 1)
+            self._begin_episode(self.tick + 1, start_tick)
         return applied
 
-    def _begin_episode(self, first_decision: int) -> None:
-        """The previous episode's queued actions go (a start record that comes after the
-        new episode's first plan, which DDS does not rule out, drops that plan too: the
-        next one covers); the d ticks from the episode's first decision on play the
-        fallback, no gaps, as in the runner, where no plan can reach them either."""
-        self.buffer.reset(clear_stats=False)
+    def _begin_episode(self, first_decision: int, start_tick: int | None = None) -> None:
+        """The previous episode's queued actions go; the d ticks from the episode's first
+        decision on play the fallback, no gaps, as in the runner, where no plan can reach
+        them either. A start record that comes late (``start_tick``: the episode began at
+        a tick already played) keeps the plans decided from that tick on: DDS may deliver
+        the new episode's first plan before its record, and dropping it cost d - 1 gaps."""
+        if start_tick is None:
+            self.buffer.reset(clear_stats=False)
+        else:
+            self.buffer.drop_plans_before(start_tick)
         self._hold_until = first_decision + self.delay_steps
         self._consecutive = 0
 

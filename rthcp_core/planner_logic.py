@@ -98,6 +98,7 @@ class PlannerLogic:
         self.mirror = ActionBuffer(fallback_action=fallback_action)
         self.generation = 0            # episode starts applied; each decision belongs to one
         self.stale_decisions = 0       # taken before an episode start: not published
+        self._start_due: int | None = None   # a late start record's start tick, still newest
         self._lock = threading.Lock()
 
     @property
@@ -121,12 +122,31 @@ class PlannerLogic:
             return DecisionJob(tick, self.generation) if decide else None
 
     def on_episode(self, event: Any) -> bool:
-        """An ``rthcp_core.messages.EpisodeEvent``; False when it was a duplicate or older."""
+        """An ``rthcp_core.messages.EpisodeEvent``; False when it was a duplicate or older.
+
+        A start record that comes after its start state (the state's callback ran first)
+        makes the decision at that state due: ``decide_at_late_start`` hands it out while
+        that state is still the newest, as the runner decides at an episode's first state;
+        otherwise the next state decides."""
         with self._lock:
             applied, start_tick = self.episodes.on_event(event)
-            if start_tick is not None:        # its start state is past: decide at the next
-                self._begin_episode(self.tick + 1)
+            self._start_due = None
+            if start_tick is not None:
+                newest = start_tick == self.tick
+                self._begin_episode(start_tick if newest else self.tick + 1)
+                self._start_due = start_tick if newest else None
             return applied
+
+    def decide_at_late_start(self) -> DecisionJob | None:
+        """The decision from the newest state, when a late start record (``on_episode``)
+        made it due and no inference is running; None otherwise (the next state decides).
+        The caller plans it from that state, as for ``on_state``'s jobs."""
+        with self._lock:
+            tick, self._start_due = self._start_due, None
+            if tick is None or tick != self.tick:      # none due, or a newer state came
+                return None
+            decide = self.schedule.on_state(self.episodes.in_episode, tick)
+            return DecisionJob(tick, self.generation) if decide else None
 
     def _begin_episode(self, decide_at: int) -> None:
         self.mirror.reset(clear_stats=False)

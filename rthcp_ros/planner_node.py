@@ -106,6 +106,7 @@ class PlannerNode(Node):
         self.decision_failures = 0           # decisions that raised (no plan was sent)
         self.load_ms = Rolling()
         self._job: _Job | None = None
+        self._newest_sample = None         # the newest accepted joint state (a late start)
         self._planned_generation = 0         # episode of the last decision (warm start)
         self._staged = None                  # (model, agent, version, step) to swap in
         self._cond = threading.Condition()
@@ -173,11 +174,16 @@ class PlannerNode(Node):
             return
         with self._cond:
             decision = self.logic.on_state(sample.stamp_ns)
-            if decision is not None:              # hand over; the worker plans
-                self._job = _Job(decision, sample.stamp_ns, sample.state)
-                self._cond.notify()
+            self._newest_sample = sample
+            self._hand_over(decision, sample)
         if self.explore and self.logic.in_episode:
             self.train_ticks += 1
+
+    def _hand_over(self, decision: DecisionJob | None, sample) -> None:
+        """Give the worker a decision to plan (the caller holds ``_cond``)."""
+        if decision is not None:
+            self._job = _Job(decision, sample.stamp_ns, sample.state)
+            self._cond.notify()
 
     def on_episode(self, msg: String) -> None:
         event = common.checked_episode_event(self, msg)
@@ -185,8 +191,10 @@ class PlannerNode(Node):
             return
         with self._cond:
             applied = self.logic.on_episode(event)
-        if applied and event.event == "start":
-            self.explore = not event.evaluation
+            if applied and event.event == "start":
+                self.explore = not event.evaluation
+            # a start record after its start state: decide from that state now
+            self._hand_over(self.logic.decide_at_late_start(), self._newest_sample)
 
     def on_checkpoint(self, msg: String) -> None:
         try:

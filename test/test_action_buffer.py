@@ -140,6 +140,7 @@ class _Reference:
     def __init__(self, fallback: float, history_len: int):
         self.fallback, self.history_len = fallback, history_len
         self.queued: dict[int, float] = {}
+        self.plan_of: dict[int, int] = {}  # queued tick -> the plan it came from
         self.played: dict[int, float] = {}
         self.popped: list[int] = []
         self.newest: int | None = None
@@ -163,7 +164,13 @@ class _Reference:
                 continue
             self.clamped += not -1.0 <= a <= 1.0
             self.queued[start + k] = min(max(a, -1.0), 1.0)
+            self.plan_of[start + k] = plan_id
         return True, start < now, superseded
+
+    def drop_plans_before(self, plan_id):
+        old = [t for t in self.queued if self.plan_of[t] < plan_id]
+        self.queued = {t: a for t, a in self.queued.items() if self.plan_of[t] >= plan_id}
+        return len(old)
 
     def pop(self, tick):
         self.next_tick = tick + 1
@@ -228,6 +235,11 @@ class BufferMachine(RuleBasedStateMachine):
                 self.buffer.pending(from_tick, count)
         else:
             assert self.buffer.pending(from_tick, count) == self.ref.pending(from_tick, count)
+
+    @rule(back=st.integers(-1, 4))
+    def drop_plans_before(self, back):
+        plan_id = self.plan_id - back
+        assert self.buffer.drop_plans_before(plan_id) == self.ref.drop_plans_before(plan_id)
 
     @rule(offset=st.integers(-3, 8))
     def depth(self, offset):
@@ -300,6 +312,20 @@ def test_reset_starts_a_new_episode():
     assert buffer.submit(0, 0, [0.4], current_tick=0).accepted  # old ids forgotten
     assert buffer.pop(0) == (0.4, True)  # ticks restart
     assert buffer.pop(1) == (0.0, False)  # not the old plan's 0.6
+
+
+def test_drop_plans_before_keeps_newer_plans_plan_order_and_tick_position():
+    # a new episode whose start record came after its first plan: that plan stays
+    buffer = ActionBuffer()
+    buffer.submit(4, 6, [0.4] * 5, current_tick=5)       # previous episode: ticks 6..10
+    buffer.pop(5)
+    buffer.submit(6, 9, [0.6] * 5, current_tick=7)       # the new episode's: ticks 9..13
+    assert buffer.drop_plans_before(6) == 3               # ticks 6, 7, 8 of plan 4
+    assert buffer.pending(6, 4) == [0.0, 0.0, 0.0, 0.6]
+    assert buffer.newest_plan_id == 6 and buffer.next_tick == 6
+    assert not buffer.submit(5, 9, [0.5], current_tick=7).accepted   # order kept
+    assert buffer.pop(6) == (0.0, False) and buffer.pop(9) == (0.6, True)
+    assert buffer.drop_plans_before(7) == 4 and buffer.depth(0) == 0
 
 
 def test_reset_can_keep_the_stats():

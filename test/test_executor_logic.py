@@ -94,10 +94,23 @@ class _Graph:
         self.decisions: list[tuple[int, list[float]]] = []   # (tick, pending volts)
         self.played: dict[int, tuple[float, bool]] = {}      # stamp index -> (V, from plan)
 
-    def state(self, k: int, publish: bool = True) -> None:
+    def state(self, k: int, publish: bool = True, to: str = "both") -> None:
         stamp = T0 + k * DT_NS
-        self.played[k] = self.executor.on_state(stamp)
-        job = self.planner.on_state(stamp)
+        if to != "planner":
+            self.played[k] = self.executor.on_state(stamp)
+        if to != "executor":
+            self._decide(self.planner.on_state(stamp), publish)
+
+    def event(self, kind: str, episode: int, k: int, to: str = "both") -> None:
+        """An episode record, to both nodes or (delivered late to the other) to one."""
+        event = EpisodeEvent(kind, episode, k, T0 + k * DT_NS)
+        if to != "planner":
+            self.executor.on_episode(event)
+        if to != "executor":
+            self.planner.on_episode(event)
+            self._decide(self.planner.decide_at_late_start())   # as the planner node does
+
+    def _decide(self, job, publish: bool = True) -> None:
         if job is None:
             return
         pending = self.planner.pending(job)
@@ -106,13 +119,8 @@ class _Graph:
         actions = [job.tick / 4000.0] * self.horizon
         assert self.planner.record_plan(job, actions)
         if publish:
-            _plan(self.executor, k, self.d, actions)
+            _plan(self.executor, job.tick, self.d, actions)
         self.planner.schedule.done()
-
-    def event(self, kind: str, episode: int, k: int) -> None:
-        event = EpisodeEvent(kind, episode, k, T0 + k * DT_NS)
-        self.executor.on_episode(event)
-        self.planner.on_episode(event)
 
 
 def test_an_outage_skips_its_ticks_on_both_sides_and_drops_their_actions_as_past():
@@ -181,8 +189,9 @@ def test_a_new_episode_never_plays_or_predicts_the_previous_episodes_plans():
 
 def test_a_start_record_after_its_state_still_drops_the_old_plans():
     # the record is published first, but the state's callback may run first: the start
-    # then applies to the tick already counted, and the planner decides at the next state;
-    # the executor holds 0 V (no gap) until that decision's plan can play
+    # then applies to the tick already counted; the planner decides from that state at once,
+    # predicting the runner's 0 V (the executor played the old plan's action there before
+    # the record told it), and the executor holds 0 V (no gap) until that plan plays
     graph = _Graph(d=2)
     for k in range(10):
         graph.state(k)
@@ -191,10 +200,41 @@ def test_a_start_record_after_its_state_still_drops_the_old_plans():
     graph.event("start", 1, 10)
     for k in range(11, 16):
         graph.state(k)
-    assert (11, [0.0, 0.0]) in graph.decisions
-    assert graph.played[11] == graph.played[12] == (0.0, False)   # old plans dropped
-    assert graph.played[13] == (pytest.approx(0.011), True)
+    assert graph.played[10] == (pytest.approx(0.008), True)        # not known to be new yet
+    assert (10, [0.0, 0.0]) in graph.decisions
+    assert graph.played[11] == (0.0, False)                        # old plans dropped
+    assert graph.played[12] == (pytest.approx(0.010), True)
     assert graph.executor.gaps == 0
+
+
+@pytest.mark.parametrize("d", [2, 3])
+@pytest.mark.parametrize("late", ["executor", "planner"])
+def test_a_start_record_late_at_one_node_costs_no_gap(d, late):
+    # DDS orders no two topics: one node may get a start record after the start state
+    # (and, the executor, after the plan decided from it too). The executor dropped that
+    # plan (d - 1 gaps) and the planner decided a tick late (1 gap); now the plan from the
+    # start state plays from d ticks on, and the decisions after it predict what played
+    # (the start decision too where the executor knew in time; else it played the old
+    # plan's action at the start tick, before the record told it)
+    graph, n = _Graph(d=d), 10
+    for k in range(n):
+        graph.state(k)
+    graph.event("end", 0, n - 1)
+    on_time = "planner" if late == "executor" else "executor"
+    graph.event("start", 1, n, to=on_time)
+    graph.state(n, to=on_time)
+    graph.state(n, to=late)
+    graph.event("start", 1, n, to=late)
+    for k in range(n + 1, n + 4 * d):
+        graph.state(k)
+    assert graph.executor.gaps == 0
+    assert [graph.played[n + d + j] for j in range(d)] == [(pytest.approx(n / 1000), True)] * d
+    first = n if late == "planner" else n + 1
+    checked = [(tick, pending) for tick, pending in graph.decisions
+               if first <= tick and tick + d <= n + 4 * d - 1]
+    assert len(checked) >= 2
+    for tick, pending in checked:                      # volts, as played
+        assert pending == [pytest.approx(graph.played[tick + j][0]) for j in range(d)], tick
 
 
 def test_duplicate_and_older_episode_records_change_nothing():

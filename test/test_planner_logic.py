@@ -199,3 +199,33 @@ def test_a_decision_late_at_the_end_of_an_episode_does_not_make_the_next_start_l
     planner.on_episode(EpisodeEvent("start", 1, 11, T0 + 11 * DT_NS))
     job = planner.on_state(T0 + 11 * DT_NS)
     assert job is not None and job.tick == 11 and planner.schedule.late == 0
+
+
+def test_a_start_record_after_its_state_decides_from_that_state_while_it_is_newest():
+    # the state's callback ran before the record's: decide from the start state now (as
+    # the runner does), not a tick later, whose plan came one tick after the executor's
+    # d held ticks (a gap)
+    planner = _episode_0_with_instant_decisions(10)
+    planner.on_episode(EpisodeEvent("end", 0, 9, T0 + 9 * DT_NS))
+    assert planner.on_state(T0 + 10 * DT_NS) is None            # not yet known as a start
+    assert planner.decide_at_late_start() is None               # nothing due
+    planner.on_episode(EpisodeEvent("start", 1, 10, T0 + 10 * DT_NS))
+    job = planner.decide_at_late_start()
+    assert job is not None and job.tick == 10 and planner.pending(job) == [0.0, 0.0]
+    assert planner.decide_at_late_start() is None               # handed out once
+    assert planner.record_plan(job, [0.5] * 4)
+    planner.schedule.done()
+    assert planner.on_state(T0 + 11 * DT_NS) is None            # next due at 12
+    assert planner.on_state(T0 + 12 * DT_NS).tick == 12
+    assert planner.schedule.late == 0
+
+
+def test_a_start_record_later_than_a_newer_state_leaves_the_decision_to_the_next_state():
+    planner = _episode_0_with_instant_decisions(10)
+    planner.on_episode(EpisodeEvent("end", 0, 9, T0 + 9 * DT_NS))
+    planner.on_state(T0 + 10 * DT_NS)
+    planner.on_state(T0 + 11 * DT_NS)
+    planner.on_episode(EpisodeEvent("start", 1, 10, T0 + 10 * DT_NS))
+    assert planner.decide_at_late_start() is None               # state 10 is not the newest
+    job = planner.on_state(T0 + 12 * DT_NS)
+    assert job is not None and job.tick == 12 and planner.pending(job) == [0.0, 0.0]
