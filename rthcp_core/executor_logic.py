@@ -125,7 +125,7 @@ class ExecutorLogic:
     def on_episode(self, event: Any) -> bool:
         """An ``rthcp_core.messages.EpisodeEvent``; False when it was a duplicate or older."""
         applied, start_tick = self.episodes.on_event(event)
-        if start_tick is not None:      # a late record: the planner decides at the next tick
+        if start_tick is not None:      # a late record: its start state has played
             self._begin_episode(self.tick + 1, start_tick)
         return applied
 
