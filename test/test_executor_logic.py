@@ -222,8 +222,8 @@ def test_a_start_record_late_at_one_node_costs_no_gap(d, late):
     graph.event("end", 0, n - 1)
     on_time = "planner" if late == "executor" else "executor"
     graph.event("start", 1, n, to=on_time)
-    graph.state(n, to=on_time)
-    graph.state(n, to=late)
+    graph.state(n, to="executor")
+    graph.state(n, to="planner")             # decides if it knows of the start: plan sent
     graph.event("start", 1, n, to=late)
     for k in range(n + 1, n + 4 * d):
         graph.state(k)
