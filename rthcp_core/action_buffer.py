@@ -256,12 +256,14 @@ class ActionBuffer:
         """
         plan_id = _as_int("plan_id", plan_id)
         with self._lock:
-            old = [tick for tick in self._ticks if self._plan_of[tick] < plan_id]
-            for tick in old:
+            # a newer plan replaces every queued tick from its first on, so plan ids never
+            # decrease along the queued ticks: the older plans' ticks are a prefix
+            ticks, dropped = self._ticks, 0
+            while ticks and self._plan_of[ticks[0]] < plan_id:
+                tick = ticks.popleft()
                 del self._actions[tick], self._plan_of[tick]
-            if old:
-                self._ticks = deque(tick for tick in self._ticks if tick in self._actions)
-            return len(old)
+                dropped += 1
+            return dropped
 
     def reset(self, clear_stats: bool = True) -> None:
         """Forget queued actions, plan order and tick position (new episode, ticks restart)."""

@@ -130,11 +130,10 @@ class PlannerLogic:
         otherwise the next state decides."""
         with self._lock:
             applied, start_tick = self.episodes.on_event(event)
-            self._start_due = None
+            newest = start_tick is not None and start_tick == self.tick
+            self._start_due = start_tick if newest else None
             if start_tick is not None:
-                newest = start_tick == self.tick
                 self._begin_episode(start_tick if newest else self.tick + 1)
-                self._start_due = start_tick if newest else None
             return applied
 
     def decide_at_late_start(self) -> DecisionJob | None:
