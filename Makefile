@@ -8,7 +8,7 @@ STAMP := $(VENV)/.installed
 
 venv: $(STAMP)
 
-$(STAMP): requirements.txt
+$(STAMP): requirements.txt setup.py
 	@command -v $(PYTHON) >/dev/null 2>&1 || { echo "need $(PYTHON) on PATH (or make PYTHON=...)"; exit 1; }
 	test -x $(PY) || $(PYTHON) -m venv $(VENV)
 	$(PY) -m pip install --quiet --upgrade pip
@@ -23,7 +23,7 @@ demo: venv
 
 # The same learning headless, in virtual time (rthcp train + evaluate, 7.5k steps).
 demo-headless: venv
-	$(PY) -m rthcp_core.cli demo --output runs/demo_headless
+	$(PY) -m rthcp_core.headless.cli demo --output runs/demo_headless
 
 test: venv
 	$(PY) -m pytest -q test --ignore=test/benchmarks

@@ -22,7 +22,7 @@ setup(
     tests_require=["pytest"],
     entry_points={
         "console_scripts": [
-            "rthcp = rthcp_core.cli:main",
+            "rthcp = rthcp_core.headless.cli:main",
             "bridge = rthcp_ros.bridge_node:main",
             "planner = rthcp_ros.planner_node:main",
             "executor = rthcp_ros.executor_node:main",

@@ -290,7 +290,7 @@ class ScheduleConfig:
 
 @dataclass
 class SafetyConfig:
-    """Limits the bridge enforces on every backend (rthcp_core.safety is their one home)."""
+    """Limits the bridge enforces on every backend (rthcp_core.graph.safety is their one home)."""
 
     max_voltage_v: float = 4.0               # |command| above this is over-voltage
     over_voltage: str = "zero"               # "zero": refuse (0 V); "clamp": saturate at max

@@ -1,7 +1,7 @@
 """bridge: the pendulum (``backend: sim``, the twin; ``serial``, the robot) on the ROS graph.
 
 What each tick decides (the SafetyLayer, homing, the episodes, the voltage written) is
-``rthcp_core.bridge_logic.BridgeLogic``; this node times the ticks, stamps each state onto
+``rthcp_core.graph.bridge_logic.BridgeLogic``; this node times the ticks, stamps each state onto
 ROS time and publishes. Every tick one state is read and published on /furuta/joint_states
 (effort = the voltage held during the tick that just ended), and the voltage the safety layer
 allows is written. /furuta/command is written to the device on arrival (a command computed
@@ -48,13 +48,13 @@ from sensor_msgs.msg import JointState
 from std_msgs.msg import Float64MultiArray, String
 from std_srvs.srv import Trigger
 
-from rthcp_core.bag import JointStateFrame
-from rthcp_core.bridge_logic import BridgeLogic
+from rthcp_core.storage.bag import JointStateFrame
+from rthcp_core.graph.bridge_logic import BridgeLogic
 from rthcp_core.config import ConfigError, SafetyConfig, SerialConfig
-from rthcp_core.diagnostics import Rolling, TickJitter
+from rthcp_core.graph.diagnostics import Rolling, TickJitter
 from rthcp_core.messages import JOINT_NAMES, EpisodeEvent, joint_state_fields
-from rthcp_core.node_params import BridgeParams
-from rthcp_core.task import episode_seed
+from rthcp_core.graph.node_params import BridgeParams
+from rthcp_core.system.task import episode_seed
 from rthcp_ros import common
 
 SUMMARY = "bridge: the Furuta pendulum (twin or robot) behind SafetyLayer, 50 Hz joint states."
@@ -75,11 +75,11 @@ class BridgeNode(Node):
         self.period_s = self.task.period_s
         sim = self.params.backend == "sim"
         if sim:
-            from rthcp_core.backends import SimBackend
-            from rthcp_core.twin import make_env
+            from rthcp_core.hardware.backends import SimBackend
+            from rthcp_core.system.twin import make_env
             backend = SimBackend(env=make_env(self.run), seed=episode_seed(self.run.seed, 0))
         else:
-            from rthcp_core.backends import SerialBackend
+            from rthcp_core.hardware.backends import SerialBackend
             if extras["serial"].period_s != self.period_s:
                 # the device ticks at serial.period_s; everything downstream counts task ticks
                 raise ConfigError(f"serial.period_s = {extras['serial'].period_s!r}: must equal "

@@ -1,6 +1,6 @@
 """What every rthcp node shares: QoS per topic, parameter declaration, diagnostics, main().
 
-Parameters: each node declares the fields of its ``rthcp_core.node_params.<Node>Params``
+Parameters: each node declares the fields of its ``rthcp_core.graph.node_params.<Node>Params``
 dataclass and the RunConfig sections it uses as dotted names (``task.max_voltage_v``), with
 the dataclass field comments as descriptions. ``run_config`` names a RunConfig YAML shared
 by the nodes; its values become the defaults that ``--params-file`` / ``-p`` override. An
@@ -31,9 +31,9 @@ from rclpy.signals import SignalHandlerOptions
 from rclpy.qos import DurabilityPolicy, HistoryPolicy, QoSProfile, ReliabilityPolicy
 
 from rthcp_core.config import ConfigError, RunConfig, from_dict, load_config
-from rthcp_core.diagnostics import diagnostic_values
+from rthcp_core.graph.diagnostics import diagnostic_values
 from rthcp_core.messages import EpisodeEvent, joint_state_sample, stamp_to_ns
-from rthcp_core.node_params import NodeParameter, merge, parameter_table, require_known, unflatten
+from rthcp_core.graph.node_params import NodeParameter, merge, parameter_table, require_known, unflatten
 from rthcp_core.topics import CHECKPOINT, COMMAND, DIAGNOSTICS, EPISODE, JOINT_STATES, PLAN
 from rthcp_core.validation import InvalidInput
 

@@ -50,7 +50,7 @@ DOMAIN_RANGE = (100, 200)
 # ---------------------------------------------------------------------------- pure parts
 
 def parse_value(text: str) -> Any:
-    """A /diagnostics KeyValue string (rthcp_core.diagnostics.format_value) -> Python value."""
+    """A /diagnostics KeyValue string (rthcp_core.graph.diagnostics.format_value) -> Python value."""
     if text == "true":
         return True
     if text == "false":
@@ -261,10 +261,10 @@ def plot_learning_curve(rows: list[dict[str, Any]], path: Path, threshold: float
                         ) -> Path:
     """Return of every learned episode vs the learner's real transitions at that point.
 
-    Not rthcp_core.plots.learning_curve: that one plots evaluation means with their spread,
+    Not rthcp_core.headless.plots.learning_curve: that one plots evaluation means with their spread,
     while the live graph has one return per episode, training and evaluation ones.
     """
-    from rthcp_core.plots import plt, save_returns_plot
+    from rthcp_core.headless.plots import plt, save_returns_plot
 
     fig, ax = plt.subplots(figsize=(6, 3.6))
     for evaluation, label, style in ((False, "training episodes", "."),
@@ -468,7 +468,7 @@ def run_demo(output: Path, minutes: float, domain_id: int, run_config: Path | No
     checkpoints = output / "checkpoints"
     episodes_csv = checkpoints / "episodes.csv"
     rows_before = len(read_episode_rows(episodes_csv))
-    from rthcp_core.checkpoint import list_checkpoints
+    from rthcp_core.storage.checkpoint import list_checkpoints
     found = list_checkpoints(checkpoints)
     planner_checkpoint = found[-1][1] if found else None
     bag_name = datetime.now().strftime("rthcp_%Y%m%d_%H%M%S")

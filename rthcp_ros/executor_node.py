@@ -8,7 +8,7 @@ and the points' time_from_start = (d + j) dt the ticks k + d + j it fills in the
 ActionBuffer. A tick no plan covers plays 0 V and counts a gap; gaps are counted inside
 episodes once a planned action has played (start-up and homing are not gaps). An episode
 start drops the previous episode's actions and plays 0 V for its first d ticks, no gaps, as
-the headless runner does (rthcp_core.executor_logic.ExecutorLogic).
+the headless runner does (rthcp_core.graph.executor_logic.ExecutorLogic).
 """
 from __future__ import annotations
 
@@ -22,10 +22,10 @@ from std_msgs.msg import Float64MultiArray, String
 from trajectory_msgs.msg import JointTrajectory
 
 from rthcp_core.config import ConfigError
-from rthcp_core.diagnostics import Rolling
-from rthcp_core.executor_logic import ExecutorLogic
+from rthcp_core.graph.diagnostics import Rolling
+from rthcp_core.graph.executor_logic import ExecutorLogic
 from rthcp_core.messages import stamp_to_ns
-from rthcp_core.node_params import ExecutorParams
+from rthcp_core.graph.node_params import ExecutorParams
 from rthcp_core.validation import InvalidInput
 from rthcp_ros import common
 

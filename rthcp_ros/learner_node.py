@@ -2,10 +2,10 @@
 
 A worker thread scans ``bag_dir`` (one bag directory, ours or ``ros2 bag record -s mcap``'s,
 or a directory of them) for closed splits, reads /furuta/joint_states and /rthcp/episode
-from each, and cuts transitions with rthcp_core.transitions.TransitionBuilder (never across a
+from each, and cuts transitions with rthcp_core.graph.transitions.TransitionBuilder (never across a
 reset). Each new transition is followed by ``Learner.after_step`` (TD3 on real data), each
 finished episode by ``Learner.between_episodes`` (model refit, imagination). New weights
-are written atomically (rthcp_core.checkpoint) and announced on /rthcp/checkpoint as JSON
+are written atomically (rthcp_core.storage.checkpoint) and announced on /rthcp/checkpoint as JSON
 {path, version, step}, at most one per ``announce_period_s``, also between the splits of a
 backlog. A truncated or corrupt split is skipped with a warning naming it,
 except the one a crashed recorder left (unlisted, untouched for ``stale_split_s`` and not
@@ -34,15 +34,15 @@ import torch
 from rclpy.node import Node
 from std_msgs.msg import String
 
-from rthcp_core.bag import BagScanner, decode_episode_event, decode_joint_state, \
+from rthcp_core.storage.bag import BagScanner, decode_episode_event, decode_joint_state, \
     read_split_safely
-from rthcp_core.checkpoint import checkpoint_path, list_checkpoints, load_latest_checkpoint, \
+from rthcp_core.storage.checkpoint import checkpoint_path, list_checkpoints, load_latest_checkpoint, \
     save_checkpoint
 from rthcp_core.config import ConfigError
 from rthcp_core.messages import joint_state_sample
-from rthcp_core.node_params import LearnerParams
-from rthcp_core.schedule import Learner
-from rthcp_core.transitions import TransitionBuilder
+from rthcp_core.graph.node_params import LearnerParams
+from rthcp_core.agent.schedule import Learner
+from rthcp_core.graph.transitions import TransitionBuilder
 from rthcp_core.validation import InvalidInput
 from rthcp_ros import common
 

@@ -15,7 +15,7 @@ fallback is 0 V (ExecutorParams refuses any other), which the mirror predicts.
 
 Episodes: at a start record the mirror is cleared and the first decision is due at the
 episode's first state (0 V pending), as in the headless runner; a decision taken from the
-previous episode's states is not published (rthcp_core.planner_logic.PlannerLogic).
+previous episode's states is not published (rthcp_core.graph.planner_logic.PlannerLogic).
 
 Weights: /rthcp/checkpoint announces a file; a loader thread reads it and stages the new
 networks; the worker swaps them in between two decisions, never during one. Exploration
@@ -38,16 +38,16 @@ from sensor_msgs.msg import JointState
 from std_msgs.msg import String
 from trajectory_msgs.msg import JointTrajectory, JointTrajectoryPoint
 
-from rthcp_core.checkpoint import CheckpointError, load_checkpoint
+from rthcp_core.storage.checkpoint import CheckpointError, load_checkpoint
 from rthcp_core.config import ConfigError
-from rthcp_core.controllers import make_controller
-from rthcp_core.diagnostics import Rolling
+from rthcp_core.agent.controllers import make_controller
+from rthcp_core.graph.diagnostics import Rolling
 from rthcp_core.messages import checkpoint_announcement_path, ns_to_stamp, plan_points
-from rthcp_core.model import make_model
-from rthcp_core.node_params import PlannerParams
-from rthcp_core.planner import HybridPlanner
-from rthcp_core.planner_logic import DecisionJob, PlannerLogic, networks_from_payload
-from rthcp_core.td3 import TD3Agent
+from rthcp_core.agent.model import make_model
+from rthcp_core.graph.node_params import PlannerParams
+from rthcp_core.agent.planner import HybridPlanner
+from rthcp_core.graph.planner_logic import DecisionJob, PlannerLogic, networks_from_payload
+from rthcp_core.agent.td3 import TD3Agent
 from rthcp_core.validation import InvalidInput
 from rthcp_ros import common
 
@@ -138,7 +138,7 @@ class PlannerNode(Node):
         if run.delay_steps > 0:             # RunConfig refuses d > planner.horizon
             self.get_logger().info(f"d = {run.delay_steps} (fixed by delay_steps)")
             return run.delay_steps
-        from rthcp_core.calibrate import calibrated_delay, decision_times, format_table, \
+        from rthcp_core.headless.calibrate import calibrated_delay, decision_times, format_table, \
             table_row
         cfg = run.planner
         margin = self.params.calibration_margin

@@ -2,7 +2,7 @@
 ``ros2 bag record -s mcap --max-bag-duration N``.
 
 Callbacks receive the serialized bytes (``raw=True``) and only queue them with their receive
-time; a writer thread appends them through rthcp_core.bag.BagWriter, so the DDS side never
+time; a writer thread appends them through rthcp_core.storage.bag.BagWriter, so the DDS side never
 waits for compression or the disk. A full queue drops (and counts) instead of blocking.
 Splits close after ``max_bag_duration_s`` and, with ``split_on_episode``, just before each
 episode start record, so a finished episode is complete in closed splits. Chunks are
@@ -22,9 +22,9 @@ from pathlib import Path
 from rclpy.node import Node
 from rclpy.qos import DurabilityPolicy, QoSProfile, ReliabilityPolicy
 
-from rthcp_core.bag import BagWriter, decode_episode_event, qos_profile_yaml
+from rthcp_core.storage.bag import BagWriter, decode_episode_event, qos_profile_yaml
 from rthcp_core.config import ConfigError
-from rthcp_core.node_params import RecorderParams
+from rthcp_core.graph.node_params import RecorderParams
 from rthcp_core.topics import EPISODE, MESSAGE_TYPES
 from rthcp_core.validation import InvalidInput
 from rthcp_ros import common

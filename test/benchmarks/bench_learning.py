@@ -21,7 +21,7 @@ from pathlib import Path
 
 ROOT = Path(__file__).resolve().parents[2]
 sys.path.insert(0, str(ROOT))
-from rthcp_core import compare  # noqa: E402
+from rthcp_core.headless import compare  # noqa: E402
 
 
 def _delays(algorithm: str, delays: list[int]) -> list[int]:
@@ -37,7 +37,7 @@ def _launch(algorithm: str, delay: int, seed: int, steps: int, out: Path,
             stop_return: float) -> subprocess.Popen:
     run_dir = _run_dir(out, algorithm, delay, seed)
     run_dir.mkdir(parents=True, exist_ok=True)
-    cmd = [sys.executable, "-m", "rthcp_core.cli", "train", "--algorithm", algorithm,
+    cmd = [sys.executable, "-m", "rthcp_core.headless.cli", "train", "--algorithm", algorithm,
            "--delay", str(delay), "--seed", str(seed), "--steps", str(steps),
            "--stop-return", str(stop_return), "--output", str(run_dir), "--quiet", "--fresh"]
     log = (run_dir / "train.log").open("w")

@@ -33,7 +33,7 @@ from pathlib import Path
 
 import numpy as np
 
-from rthcp_core import protocol as proto
+from rthcp_core.hardware import protocol as proto
 
 NEED_FRAMES_S = 1000   # 1 kHz control: one State per tick
 
@@ -117,7 +117,7 @@ def test_bench_device_state_to_joint_state_published() -> None:
     with tempfile.TemporaryDirectory(prefix="rthcp-bench-") as tmp:
         link, log = Path(tmp) / "tty", Path(tmp) / "send.log"
         emu = subprocess.Popen(
-            [sys.executable, "-m", "rthcp_core.emulator", "--pty", "--link", str(link),
+            [sys.executable, "-m", "rthcp_core.hardware.emulator", "--pty", "--link", str(link),
              "--send-log", str(log), "--duration-s", str(ticks * 0.02 + 60)],
             stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True)
         # seq -> (bytes read, read() returned, publish called, publish returned)

@@ -5,8 +5,8 @@ import numpy as np
 import torch
 
 from rthcp_core.config import TD3Config
-from rthcp_core.replay import ReplayBuffer
-from rthcp_core.td3 import TD3Agent
+from rthcp_core.agent.replay import ReplayBuffer
+from rthcp_core.agent.td3 import TD3Agent
 
 
 def _filled_buffer(n: int, rng: np.random.Generator) -> ReplayBuffer:

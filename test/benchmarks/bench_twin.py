@@ -4,7 +4,7 @@ import time
 import numpy as np
 
 from rthcp_core.config import TwinConfig
-from rthcp_core.twin import FurutaTwinEnv
+from rthcp_core.system.twin import FurutaTwinEnv
 
 
 def _step_us(twin: TwinConfig, n: int = 20000) -> float:

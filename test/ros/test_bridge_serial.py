@@ -13,8 +13,8 @@ import time
 
 import numpy as np
 
-from rthcp_core.emulator import FaultInjection, FirmwareEmulator
-from rthcp_core.sensing import Encoder
+from rthcp_core.hardware.emulator import FaultInjection, FirmwareEmulator
+from rthcp_core.system.sensing import Encoder
 
 VOLTS = 0.4                # small enough that the rotor settles well inside its limit
 
@@ -144,7 +144,7 @@ def test_bridge_serial_fatal_device_error_ends_the_node(graph, probe):
     """Reflashed while unplugged: after the replug the firmware speaks another protocol
     version, a DeviceError no retry can fix. The tick thread dies; the node must not linger
     with a dead loop: 0 V, the error in its log, exit status 1 (common.EXIT_WORKER_FAILED)."""
-    from rthcp_core import protocol as proto
+    from rthcp_core.hardware import protocol as proto
     from rthcp_ros import common
 
     emulator = FirmwareEmulator(seed=0, faults=FaultInjection()).start()

@@ -100,7 +100,7 @@ class _HomingRobot:
         pass
 
     def read(self, timeout_s):
-        from rthcp_core.backends import Sample
+        from rthcp_core.hardware.backends import Sample
         self.seq += 1
         return Sample(self.seq, self.seq * 0.02, self.seq * 0.02, self.seq * 0.02,
                       np.zeros(2), np.zeros(2), 0.0)

@@ -10,7 +10,7 @@ from pathlib import Path
 import pytest
 
 from harness import REPO, new_domain_id
-from rthcp_core.diagnostics import diagnostic_values
+from rthcp_core.graph.diagnostics import diagnostic_values
 from rthcp_ros.demo_graph import LiveState, main, node_params, parse_status, parse_value, \
     plot_learning_curve, progress_line, read_episode_rows, summarize, summary_from_log, \
     summary_text

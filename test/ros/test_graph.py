@@ -6,9 +6,9 @@ import time
 
 import numpy as np
 
-from rthcp_core.checkpoint import checkpoint_path, save_checkpoint
+from rthcp_core.storage.checkpoint import checkpoint_path, save_checkpoint
 from rthcp_core.config import RunConfig
-from rthcp_core.schedule import Learner
+from rthcp_core.agent.schedule import Learner
 
 RUN_S = 20.0
 

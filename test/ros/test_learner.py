@@ -9,12 +9,12 @@ from pathlib import Path
 
 import numpy as np
 
-from rthcp_core.bag import EPISODE_TOPIC, EPISODE_TYPE, JOINT_STATE_TYPE, BagWriter, \
+from rthcp_core.storage.bag import EPISODE_TOPIC, EPISODE_TYPE, JOINT_STATE_TYPE, BagWriter, \
     EpisodeEvent, encode_episode_event, encode_joint_state, read_split_safely
-from rthcp_core.checkpoint import list_checkpoints, load_checkpoint
+from rthcp_core.storage.checkpoint import list_checkpoints, load_checkpoint
 from rthcp_core.config import RunConfig
 from rthcp_core.messages import joint_state_fields
-from rthcp_core.twin import make_env
+from rthcp_core.system.twin import make_env
 
 DT_NS = 20_000_000
 TICKS = 120           # per episode
@@ -151,7 +151,7 @@ def test_learner_skips_a_damaged_split_recovers_a_crash_left_one_and_resumes(gra
 def test_an_episode_missing_ticks_is_learned_from_but_its_return_not_logged(tmp_path):
     # a recorder started mid-episode: its partial return was logged as the episode's
     import types
-    from rthcp_core.transitions import EpisodeData
+    from rthcp_core.graph.transitions import EpisodeData
     from rthcp_ros.learner_node import LearnerNode
     learned = []
     node = types.SimpleNamespace(

@@ -14,9 +14,9 @@ def test_a_checkpoint_of_another_run_config_is_refused_naming_the_file_and_field
     import dataclasses
 
     import pytest
-    from rthcp_core.checkpoint import checkpoint_path, save_checkpoint
+    from rthcp_core.storage.checkpoint import checkpoint_path, save_checkpoint
     from rthcp_core.config import ConfigError, RunConfig
-    from rthcp_core.schedule import Learner
+    from rthcp_core.agent.schedule import Learner
 
     td3 = Learner(dataclasses.replace(RunConfig(), algorithm="td3"), capacity=100)
     payload = td3.checkpoint_payload(step=1000, episode=2)

@@ -32,7 +32,7 @@ def test_descriptions_say_what_the_nodes_do():
     """--help shows these: the bridge raises every thread (common.set_realtime, as README's
     Priorities says), and a planner without a checkpoint plans with untrained networks
     at once rather than waiting for one."""
-    from rthcp_core.node_params import BridgeParams, PlannerParams, describe_fields
+    from rthcp_core.graph.node_params import BridgeParams, PlannerParams, describe_fields
 
     assert "tick thread" not in describe_fields(BridgeParams)["realtime_priority"]
     assert "threads" in describe_fields(BridgeParams)["realtime_priority"]
@@ -43,7 +43,7 @@ def test_descriptions_say_what_the_nodes_do():
 def test_every_safety_parameter_has_its_own_description():
     # a comment continued over two fields' lines showed as two half-sentences in --help
     from rthcp_core.config import SafetyConfig
-    from rthcp_core.node_params import describe_fields
+    from rthcp_core.graph.node_params import describe_fields
 
     described = describe_fields(SafetyConfig)
     assert described["rotor_velocity_limit_rad_s"].startswith("|theta_dot| beyond this trips")
@@ -75,8 +75,8 @@ def test_help_lists_every_parameter_with_its_own_description(node, capsys):
 def test_a_device_speaking_another_protocol_version_at_start_up_is_named_as_such(graph):
     """Valid parameters, but the device answers with another protocol version: status 2 with
     both versions named, reported as a device that did not start, not as a bad parameter."""
-    from rthcp_core import protocol as proto
-    from rthcp_core.emulator import FaultInjection, FirmwareEmulator
+    from rthcp_core.hardware import protocol as proto
+    from rthcp_core.hardware.emulator import FaultInjection, FirmwareEmulator
 
     emulator = FirmwareEmulator(seed=0, faults=FaultInjection())
     emulator.hello = proto.Hello(proto.PROTOCOL_VERSION + 1, emulator.hello.firmware_name,

@@ -5,9 +5,9 @@ from __future__ import annotations
 import threading
 from types import SimpleNamespace
 
-from rthcp_core.checkpoint import checkpoint_path, save_checkpoint
+from rthcp_core.storage.checkpoint import checkpoint_path, save_checkpoint
 from rthcp_core.config import RunConfig, from_dict
-from rthcp_core.schedule import Learner
+from rthcp_core.agent.schedule import Learner
 from rthcp_ros import planner_node
 from rthcp_ros.planner_node import PlannerNode
 

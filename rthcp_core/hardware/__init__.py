@@ -1,0 +1,1 @@
+"""The robot's side: the serial protocol, the bridge's backends and the firmware emulator."""

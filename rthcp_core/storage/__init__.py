@@ -1,0 +1,1 @@
+"""What outlives a process: checkpoints and rosbag2 (mcap) bags."""
