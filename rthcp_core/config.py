@@ -13,7 +13,7 @@ import numbers
 import typing
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Any
+from typing import Any, Callable
 
 import yaml
 
@@ -25,6 +25,17 @@ class ConfigError(ValueError):
 def _require(ok: bool, name: str, value: Any, rule: str) -> None:
     if not ok:
         raise ConfigError(f"{name} = {value!r}: {rule}")
+
+
+def param(default: Any = dataclasses.MISSING, help: str = "", *,
+          factory: Callable[[], Any] | None = None) -> Any:
+    """A dataclass field and its one-line description (``help``, with units), which the
+    ROS parameter descriptors and every ``--help`` list show; ``factory`` builds a mutable
+    default (a list, a dict, a nested config)."""
+    metadata = {"help": help}
+    if factory is not None:
+        return field(default_factory=factory, metadata=metadata)
+    return field(default=default, metadata=metadata)
 
 
 @functools.lru_cache(maxsize=None)
@@ -62,18 +73,19 @@ def _non_negative(obj: Any, *names: str, prefix: str | None = None) -> None:
 
 @dataclass
 class FurutaParams:
-    """Physical parameters (SI) of the Qube-Servo-2-class Furuta pendulum (facts.md)."""
+    """Physical parameters (SI) of the Qube-Servo-2-class Furuta pendulum (the paper's
+    values: docs/paper.md)."""
 
-    rotor_length_m: float = 0.085            # L_r
-    pendulum_length_m: float = 0.129         # L_p
-    rotor_mass_kg: float = 0.095             # m_r
-    pendulum_mass_kg: float = 0.024          # m_p
-    rotor_inertia_kgm2: float = 2.3060e-4    # J_1
-    pendulum_inertia_kgm2: float = 1.3313e-4  # J_2
-    motor_resistance_ohm: float = 8.4        # R_m
-    torque_constant_nm_per_a: float = 0.042  # k_t
-    back_emf_v_s_per_rad: float = 0.042      # k_m (0 disables back-EMF braking)
-    gravity_m_s2: float = 9.8                # g
+    rotor_length_m: float = param(0.085, "L_r")
+    pendulum_length_m: float = param(0.129, "L_p")
+    rotor_mass_kg: float = param(0.095, "m_r")
+    pendulum_mass_kg: float = param(0.024, "m_p")
+    rotor_inertia_kgm2: float = param(2.3060e-4, "J_1")
+    pendulum_inertia_kgm2: float = param(1.3313e-4, "J_2")
+    motor_resistance_ohm: float = param(8.4, "R_m")
+    torque_constant_nm_per_a: float = param(0.042, "k_t")
+    back_emf_v_s_per_rad: float = param(0.042, "k_m (0 disables back-EMF braking)")
+    gravity_m_s2: float = param(9.8, "g")
 
     def __post_init__(self) -> None:
         _positive(self, "rotor_length_m", "pendulum_length_m", "rotor_mass_kg",
@@ -94,16 +106,16 @@ VELOCITY_ESTIMATES = ("filter", "midpoint")
 class TaskConfig:
     """The swing-up task shared by the twin, the planner and the learner."""
 
-    period_s: float = 0.02           # control period dt (50 Hz)
-    episode_steps: int = 500         # 10 s episodes
-    max_voltage_v: float = 4.0       # V = max_voltage_v * a, a in [-1, 1]
-    reset_noise: float = 0.1         # initial state components uniform in +-reset_noise
-    rotor_limit_cos: float = -0.4    # terminate when cos(theta) < this (about +-113.6 deg)
-    success_return: float = 300.0    # the paper's threshold reward
-    velocity_estimate: str = "midpoint"  # rates in the state: "midpoint" (the finite
-    #                                      difference advanced half a tick with the prior:
-    #                                      a third of the filter's error) or "filter" (the
-    #                                      robot's velocity filter: the paper's state)
+    period_s: float = param(0.02, "control period dt (50 Hz)")
+    episode_steps: int = param(500, "10 s episodes")
+    max_voltage_v: float = param(4.0, "V = max_voltage_v * a, a in [-1, 1]")
+    reset_noise: float = param(0.1, "initial state components uniform in +-reset_noise")
+    rotor_limit_cos: float = param(-0.4, "terminate when cos(theta) < this (about +-113.6 deg)")
+    success_return: float = param(300.0, "the paper's threshold reward")
+    velocity_estimate: str = param(
+        "midpoint", "rates in the state: 'midpoint' (the finite difference advanced half a "
+        "tick with the prior: a third of the filter's error) or 'filter' (the robot's velocity "
+        "filter: the paper's state)")
 
     def __post_init__(self) -> None:
         _positive(self, "period_s", "episode_steps", "max_voltage_v")
@@ -125,20 +137,20 @@ class TwinConfig:
     quantised encoders with filtered velocities. Set a term to 0 to switch it off.
     """
 
-    substeps: int = 10                       # internal integration at period_s / substeps
-    rotor_viscous_nms: float = 5.0e-4        # c_r
-    pendulum_viscous_nms: float = 5.0e-5     # c_p
-    rotor_coulomb_nm: float = 1.0e-3         # dry friction on the rotor joint
-    pendulum_coulomb_nm: float = 5.0e-5      # dry friction on the pendulum joint
-    cable_stiffness_nm_per_rad: float = 1.5e-3  # encoder cable pulls the rotor to centre
-    cable_damping_nms: float = 2.0e-4        # encoder cable damping on the rotor
-    actuator_lag_s: float = 0.005            # first-order lag of the motor voltage
+    substeps: int = param(10, "internal integration at period_s / substeps")
+    rotor_viscous_nms: float = param(5.0e-4, "c_r")
+    pendulum_viscous_nms: float = param(5.0e-5, "c_p")
+    rotor_coulomb_nm: float = param(1.0e-3, "dry friction on the rotor joint")
+    pendulum_coulomb_nm: float = param(5.0e-5, "dry friction on the pendulum joint")
+    cable_stiffness_nm_per_rad: float = param(1.5e-3, "encoder cable pulls the rotor to centre")
+    cable_damping_nms: float = param(2.0e-4, "encoder cable damping on the rotor")
+    actuator_lag_s: float = param(0.005, "first-order lag of the motor voltage")
     param_errors: dict[str, float] = field(default_factory=lambda: {
         "pendulum_mass_kg": 1.08, "rotor_inertia_kgm2": 1.12,
         "pendulum_inertia_kgm2": 1.06, "motor_resistance_ohm": 1.05})
-    encoder_counts: int = 2048               # counts per revolution; 0 = exact angles
-    velocity_cutoff_rad_s: float = 50.0      # robot's velocity filter; 0 = true velocities
-    angle_noise_counts: float = 0.3          # Gaussian sensor noise (std, in counts)
+    encoder_counts: int = param(2048, "counts per revolution; 0 = exact angles")
+    velocity_cutoff_rad_s: float = param(50.0, "robot's velocity filter; 0 = true velocities")
+    angle_noise_counts: float = param(0.3, "Gaussian sensor noise (std, in counts)")
 
     def __post_init__(self) -> None:
         _positive(self, "substeps")
@@ -166,17 +178,17 @@ class TwinConfig:
 class ModelConfig:
     """Dynamics model: analytic prior + residual MLP ("hybrid"), or a pure MLP ("mlp")."""
 
-    kind: str = "hybrid"                 # "hybrid" | "mlp"
-    hidden_units: int = 16               # width of each hidden layer of the MLP
-    hidden_layers: int = 4               # hidden layers of the MLP (the paper's: 4 of 16)
-    prior_substeps: int = 1              # RK4 steps of the prior per control period
-    learning_rate: float = 1e-3          # Adam step size of the model fit
-    batch_size: int = 256                # training windows per model gradient step
-    fit_epochs: int = 30                 # passes over the real data per refit (capped below)
-    max_fit_steps: int = 2000            # gradient steps per refit, at most
-    rollout_steps: int = 3               # multi-step loss horizon during fitting
-    aphynity_lambda0: float = 1.0        # initial lambda, the weight of the prediction loss
-    aphynity_tau: float = 1.0            # lambda += tau * prediction loss, each step
+    kind: str = param("hybrid", '"hybrid" | "mlp"')
+    hidden_units: int = param(16, "width of each hidden layer of the MLP")
+    hidden_layers: int = param(4, "hidden layers of the MLP (the paper's: 4 of 16)")
+    prior_substeps: int = param(1, "RK4 steps of the prior per control period")
+    learning_rate: float = param(1e-3, "Adam step size of the model fit")
+    batch_size: int = param(256, "training windows per model gradient step")
+    fit_epochs: int = param(30, "passes over the real data per refit (capped below)")
+    max_fit_steps: int = param(2000, "gradient steps per refit, at most")
+    rollout_steps: int = param(3, "multi-step loss horizon during fitting")
+    aphynity_lambda0: float = param(1.0, "initial lambda, the weight of the prediction loss")
+    aphynity_tau: float = param(1.0, "lambda += tau * prediction loss, each step")
 
     def __post_init__(self) -> None:
         _require(self.kind in ("hybrid", "mlp"), "ModelConfig.kind", self.kind,
@@ -190,24 +202,27 @@ class ModelConfig:
 class TD3Config:
     """TD3 actor-critic (Fujimoto et al.), the paper's settings but ``tau``: twice the
     paper's 0.005, so that the critics come near their long-run value within a 20k-step budget
-    (README, "Target-network rate")."""
+    (docs/design.md, "Target-network rate")."""
 
-    hidden_sizes: list[int] = field(default_factory=lambda: [400, 300])  # hidden layer widths
-    actor_lr: float = 1e-3               # Adam step size of the actor
-    critic_lr: float = 1e-3              # Adam step size of the two critics
-    gamma: float = 0.99                  # discount per control period
-    tau: float = 0.01                    # Polyak rate of the target networks, per actor update
-    policy_noise: float = 0.2            # std of the target-policy smoothing noise (normalised)
-    noise_clip: float = 0.5              # that smoothing noise is clipped to +-this
-    policy_delay: int = 2                # critic updates per actor and target update
-    batch_size: int = 256                # transitions per TD3 update
-    exploration_noise_start: float = 0.5  # std of the exploration noise at step 0 (normalised)
-    exploration_noise_end: float = 0.1   # ... its std once decayed (linearly)
-    exploration_decay_steps: int = 15000  # ... over this many environment steps
+    hidden_sizes: list[int] = param(factory=lambda: [400, 300], help="hidden layer widths")
+    actor_lr: float = param(1e-3, "Adam step size of the actor")
+    critic_lr: float = param(1e-3, "Adam step size of the two critics")
+    gamma: float = param(0.99, "discount per control period")
+    tau: float = param(0.01, "Polyak rate of the target networks, per actor update")
+    policy_noise: float = param(0.2, "std of the target-policy smoothing noise (normalised)")
+    noise_clip: float = param(0.5, "that smoothing noise is clipped to +-this")
+    policy_delay: int = param(2, "critic updates per actor and target update")
+    batch_size: int = param(256, "transitions per TD3 update")
+    exploration_noise_start: float = param(0.5,
+                                           "std of the exploration noise at step 0 (normalised)")
+    exploration_noise_end: float = param(
+        0.1, "std of the exploration noise once decayed (linearly)")
+    exploration_decay_steps: int = param(15000, "environment steps over which that noise decays")
     # not in the paper: without it the actor can saturate for good (tanh' ~ 0 while Adam
-    # goes on pushing outwards): 3 of 13 earlier runs did, and their critics learned a
+    # goes on pushing outwards): 3 of 13 runs without it did, and their critics learned a
     # bang-bang policy's values
-    actor_preactivation_l2: float = 1e-3  # weight of mean(pre-tanh^2) in the actor loss; 0 = off
+    actor_preactivation_l2: float = param(1e-3,
+                                          "weight of mean(pre-tanh^2) in the actor loss; 0 = off")
 
     def __post_init__(self) -> None:
         _require(len(self.hidden_sizes) >= 1 and all(isinstance(h, int) and h > 0
@@ -225,20 +240,21 @@ class TD3Config:
 class PlannerConfig:
     """Hybrid CEM with d-step MPC: P samples, a share from pi, I iterations, horizon H^p."""
 
-    population: int = 500            # P
-    policy_samples: int = 50         # of P, rolled out with pi through the model
-    iterations: int = 3              # I
-    horizon: int = 5                 # H^p
-    elites: int = 50                 # best sequences refitting the sampling distribution
-    temperature: float = 0.5         # softmax weight of elites by return
-    init_std: float = 0.5            # sampling std of the first iteration (normalised action)
-    min_std: float = 0.05            # floor of the sampling std refitted from the elites
-    policy_noise_std: float = 0.1    # noise on pi's actions in its share of the population
-    gamma: float = 0.99              # discount, and gamma^H on the terminal min(Q1, Q2)
-    warm_start: bool = True          # start from the previous plan's mean, shifted
-    dtype: str = "float32"           # "float32" | "bfloat16" (autocast for the networks)
-    threads: int = 1                 # torch intra-op threads while planning
-    torch_compile: bool = True       # torch.compile the plan (needs g++; else falls back to eager)
+    population: int = param(500, "P")
+    policy_samples: int = param(50, "of P, rolled out with pi through the model")
+    iterations: int = param(3, "I")
+    horizon: int = param(5, "H^p")
+    elites: int = param(50, "best sequences refitting the sampling distribution")
+    temperature: float = param(0.5, "softmax weight of elites by return")
+    init_std: float = param(0.5, "sampling std of the first iteration (normalised action)")
+    min_std: float = param(0.05, "floor of the sampling std refitted from the elites")
+    policy_noise_std: float = param(0.1, "noise on pi's actions in its share of the population")
+    gamma: float = param(0.99, "discount, and gamma^H on the terminal min(Q1, Q2)")
+    warm_start: bool = param(True, "start from the previous plan's mean, shifted")
+    dtype: str = param("float32", '"float32" | "bfloat16" (autocast for the networks)')
+    threads: int = param(1, "torch intra-op threads while planning")
+    torch_compile: bool = param(True,
+                                "torch.compile the plan (needs g++; else falls back to eager)")
 
     def __post_init__(self) -> None:
         _require(isinstance(self.torch_compile, bool), "PlannerConfig.torch_compile",
@@ -260,23 +276,25 @@ class PlannerConfig:
 class ScheduleConfig:
     """RT-HCP learning schedule (paper Sec. IV-B), tuned for a 20k-step budget."""
 
-    total_steps: int = 20000             # headless: run length; ROS learner: sizes D_real only
-    learning_starts: int = 1000          # TD3 updates begin once this many transitions exist
-    updates_per_step: int = 1            # TD3 updates on real data per environment step
-    model_fit_every: int = 1000          # N: refit the model every N steps
-    model_fit_first: int = 500           # first refit once this many transitions exist
-    imagination_every: int = 1000        # refine pi on imagined rollouts every this many steps
-    imagination_rollouts: int = 256      # start states drawn from real data
-    imagination_horizon: int = 10        # model steps of each imagined rollout
-    imagination_updates: int = 1000      # TD3 updates on imagined data per refinement
-    eval_every: int = 2500               # headless only (ROS: ignored): evaluate every N steps
-    eval_episodes: int = 5               # headless only (ROS: ignored): episodes per evaluation
-    final_eval_episodes: int = 10        # headless only (ROS: ignored): last evaluation's episodes
-    checkpoint_every: int = 5000         # headless only (ROS: ignored): checkpoint every N steps
-    stop_return: float = 0.0  # headless only (ROS: ignored): stop at this eval return (0 = never)
-    background_eval: bool = True         # headless only (ROS: ignored): evaluate in a
-                                         # second process beside the training (the same
-                                         # rows as in line); in line when stop_return is set
+    total_steps: int = param(20000, "headless: run length; ROS learner: sizes D_real only")
+    learning_starts: int = param(1000, "TD3 updates begin once this many transitions exist")
+    updates_per_step: int = param(1, "TD3 updates on real data per environment step")
+    model_fit_every: int = param(1000, "N: refit the model every N steps")
+    model_fit_first: int = param(500, "first refit once this many transitions exist")
+    imagination_every: int = param(1000, "refine pi on imagined rollouts every this many steps")
+    imagination_rollouts: int = param(256, "start states drawn from real data")
+    imagination_horizon: int = param(10, "model steps of each imagined rollout")
+    imagination_updates: int = param(1000, "TD3 updates on imagined data per refinement")
+    eval_every: int = param(2500, "headless only (ROS: ignored): evaluate every N steps")
+    eval_episodes: int = param(5, "headless only (ROS: ignored): episodes per evaluation")
+    final_eval_episodes: int = param(10,
+                                     "headless only (ROS: ignored): last evaluation's episodes")
+    checkpoint_every: int = param(5000, "headless only (ROS: ignored): checkpoint every N steps")
+    stop_return: float = param(
+        0.0, "headless only (ROS: ignored): stop at this eval return (0 = never)")
+    background_eval: bool = param(
+        True, "headless only (ROS: ignored): evaluate in a second process beside the training "
+        "(the same rows as in line); in line when stop_return is set")
 
     def __post_init__(self) -> None:
         _positive(self, "total_steps", "updates_per_step", "model_fit_every", "eval_every",
@@ -292,23 +310,29 @@ class ScheduleConfig:
 class SafetyConfig:
     """Limits the bridge enforces on every backend (rthcp_core.graph.safety is their one home)."""
 
-    max_voltage_v: float = 4.0               # |command| above this is over-voltage
-    over_voltage: str = "zero"               # "zero": refuse (0 V); "clamp": saturate at max
-    rotor_limit_rad: float = 2.0             # |theta| beyond: 0 V, episode ends (>= task's limit)
-    rotor_rearm_rad: float = 1.5             # the trip clears once |theta| is back below this
-    rotor_velocity_limit_rad_s: float = 30.0     # |theta_dot| beyond this trips (swing-ups: ~13)
-    pendulum_velocity_limit_rad_s: float = 50.0  # |alpha_dot| beyond this trips (swing-ups: ~17)
-    velocity_rearm_fraction: float = 0.5     # a velocity trip clears below this share of it
-    command_timeout_ticks: int = 2           # no command for more than this many ticks: 0 V
-    homing_max_voltage_v: float = 1.5        # the homing PD never asks for more than this
-    homing_kp_v_per_rad: float = 3.0         # homing PD gains (V = kp theta + kd theta_dot)
-    homing_kd_v_s_per_rad: float = 0.3       # ... kd of those homing PD gains
-    homing_tolerance_rad: float = 0.05       # rotor centred: |theta| below this ...
-    homing_rate_tolerance_rad_s: float = 0.2  # ... and |theta_dot| below this
-    settle_angle_rad: float = 0.05           # pendulum settled: |alpha mod 2 pi| below this
-    settle_rate_rad_s: float = 0.3           # ... and |alpha_dot| below this ...
-    settle_ticks: int = 25                   # ... for this many consecutive ticks
-    homing_timeout_s: float = 30.0           # give up (0 V, report) after this long
+    max_voltage_v: float = param(4.0, "|command| above this is over-voltage")
+    over_voltage: str = param("zero", '"zero": refuse (0 V); "clamp": saturate at max')
+    rotor_limit_rad: float = param(2.0, "|theta| beyond: 0 V, episode ends (>= task's limit)")
+    rotor_rearm_rad: float = param(1.5, "the trip clears once |theta| is back below this")
+    rotor_velocity_limit_rad_s: float = param(30.0,
+                                              "|theta_dot| beyond this trips (swing-ups: ~13)")
+    pendulum_velocity_limit_rad_s: float = param(50.0,
+                                                 "|alpha_dot| beyond this trips (swing-ups: ~17)")
+    velocity_rearm_fraction: float = param(0.5, "a velocity trip clears below this share of it")
+    command_timeout_ticks: int = param(2, "no command for more than this many ticks: 0 V")
+    homing_max_voltage_v: float = param(1.5, "the homing PD never asks for more than this")
+    homing_kp_v_per_rad: float = param(3.0, "homing PD: V = kp theta + kd theta_dot")
+    homing_kd_v_s_per_rad: float = param(0.3, "homing PD: V = kp theta + kd theta_dot")
+    homing_tolerance_rad: float = param(
+        0.05, "rotor centred: |theta| below this (and the rate tolerance)")
+    homing_rate_tolerance_rad_s: float = param(
+        0.2, "rotor centred: |theta_dot| below this (and the angle tolerance)")
+    settle_angle_rad: float = param(
+        0.05, "pendulum settled: |alpha mod 2 pi| below this (see settle_ticks)")
+    settle_rate_rad_s: float = param(
+        0.3, "pendulum settled: |alpha_dot| below this (see settle_ticks)")
+    settle_ticks: int = param(25, "pendulum settled: both settle limits held this many ticks")
+    homing_timeout_s: float = param(30.0, "give up (0 V, report) after this long")
 
     def __post_init__(self) -> None:
         _positive(self, "max_voltage_v", "rotor_limit_rad", "rotor_rearm_rad",
@@ -333,27 +357,28 @@ class SafetyConfig:
 
 @dataclass
 class SerialConfig:
-    """The serial link to the pendulum's microcontroller (README, "Serial protocol")."""
+    """The serial link to the pendulum's microcontroller (docs/protocol.md)."""
 
-    port: str = "/dev/ttyACM0"               # serial device of the microcontroller
-    baud: int = 115200                       # ignored by USB CDC; 1 kHz needs >= 460800
-    write_timeout_s: float = 0.05            # a blocked write counts as the port failing
-    handshake_timeout_s: float = 1.0         # Hello and Config must be answered within this
-    stall_timeout_s: float = 0.5             # no valid frame for this long is an outage
-    stall_reopen_s: float = 2.0              # silent this long (no I/O error): reopen the port
-    reconnect_backoff_s: float = 0.05        # first retry after an outage, doubled per failure
-    reconnect_backoff_max_s: float = 1.0     # the doubling stops at this retry interval
-    counts_per_rev: int = 2048               # both encoders
-    rotor_sign: int = 1                      # +1 / -1: counts -> theta
-    pendulum_sign: int = 1                   # +1 / -1: counts -> alpha
-    watchdog_ms: int = 100                   # firmware: no command for this long -> 0 V
-    period_s: float = 0.02                   # the device tick (velocity filter step)
-    velocity_cutoff_rad_s: float = 50.0      # the robot's velocity filter (as TwinConfig)
-    spin_before_state_s: float = 0.0         # poll (busy) this long before a State is due
-    #                                          and after; 0 = block in select throughout
-    clock_drift_ppm: float = 200.0           # how much slower than the host's the device's
-    #                                          clock may run: crystals (Teensy) < 100, ceramic
-    #                                          resonators (Arduino Mega, Uno) up to 5000
+    port: str = param("/dev/ttyACM0", "serial device of the microcontroller")
+    baud: int = param(115200, "ignored by USB CDC; 1 kHz needs >= 460800")
+    write_timeout_s: float = param(0.05, "a blocked write counts as the port failing")
+    handshake_timeout_s: float = param(1.0, "Hello and Config must be answered within this")
+    stall_timeout_s: float = param(0.5, "no valid frame for this long is an outage")
+    stall_reopen_s: float = param(2.0, "silent this long (no I/O error): reopen the port")
+    reconnect_backoff_s: float = param(0.05, "first retry after an outage, doubled per failure")
+    reconnect_backoff_max_s: float = param(1.0, "the doubling stops at this retry interval")
+    counts_per_rev: int = param(2048, "both encoders")
+    rotor_sign: int = param(1, "+1 / -1: counts -> theta")
+    pendulum_sign: int = param(1, "+1 / -1: counts -> alpha")
+    watchdog_ms: int = param(100, "firmware: no command for this long -> 0 V")
+    period_s: float = param(0.02, "the device tick (velocity filter step)")
+    velocity_cutoff_rad_s: float = param(50.0, "the robot's velocity filter (as TwinConfig)")
+    spin_before_state_s: float = param(
+        0.0, "poll (busy) this long before a State is due and after; "
+        "0 = block in select throughout")
+    clock_drift_ppm: float = param(
+        200.0, "how much slower than the host's the device's clock may run: crystals (Teensy) "
+        "< 100, ceramic resonators (Arduino Mega, Uno) up to 5000")
 
     def __post_init__(self) -> None:
         _require(isinstance(self.port, str) and self.port != "", "SerialConfig.port",
@@ -385,11 +410,11 @@ class SerialConfig:
 class RunConfig:
     """One training run: algorithm, delay handling and every section above."""
 
-    algorithm: str = "rthcp"             # "rthcp" | "td3"
-    seed: int = 0                        # base seed: network init, sampling, twin episodes
-    delay_steps: int = 0                 # d = H_e; 0 = calibrate (H_e,min from measured T_i)
-    inference_jitter: bool = False       # draw each T_i from the measured distribution
-    torch_threads: int = 1               # torch intra-op threads (planning: planner.threads)
+    algorithm: str = param("rthcp", '"rthcp" | "td3"')
+    seed: int = param(0, "base seed: network init, sampling, twin episodes")
+    delay_steps: int = param(0, "d = H_e; 0 = calibrate (H_e,min from measured T_i)")
+    inference_jitter: bool = param(False, "draw each T_i from the measured distribution")
+    torch_threads: int = param(1, "torch intra-op threads (planning: planner.threads)")
     task: TaskConfig = field(default_factory=TaskConfig)
     physics: FurutaParams = field(default_factory=FurutaParams)
     twin: TwinConfig = field(default_factory=TwinConfig)

@@ -2,7 +2,7 @@
 
 Parameters: each node declares the fields of its ``rthcp_core.graph.node_params.<Node>Params``
 dataclass and the RunConfig sections it uses as dotted names (``task.max_voltage_v``), with
-the dataclass field comments as descriptions. ``run_config`` names a RunConfig YAML shared
+the dataclass fields' ``help`` as descriptions. ``run_config`` names a RunConfig YAML shared
 by the nodes; its values become the defaults that ``--params-file`` / ``-p`` override. An
 invalid or unknown parameter makes the node exit (status 2) with the parameter and value.
 A worker thread that dies (``start_worker``) ends the node with status 1

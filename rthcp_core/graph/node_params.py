@@ -1,17 +1,13 @@
 """The nodes' parameters: one dataclass per node, and the table that backs both the
-parameter declaration and ``--help`` (descriptions are the field comments)."""
+parameter declaration and ``--help`` (descriptions are the fields' ``help``)."""
 from __future__ import annotations
 
 import dataclasses
-import inspect
-import io
-import textwrap
-import tokenize
 import typing
-from dataclasses import dataclass, field
+from dataclasses import dataclass
 from typing import Any, Iterable, Mapping, Sequence
 
-from rthcp_core.config import ConfigError, _positive, _require
+from rthcp_core.config import ConfigError, _positive, _require, param
 from rthcp_core.topics import MESSAGE_TYPES
 
 
@@ -24,14 +20,14 @@ def _check_realtime_priority(priority: int) -> None:
 class BridgeParams:
     """The bridge node: the robot (or its twin) behind /furuta/joint_states and /furuta/command."""
 
-    backend: str = "sim"                 # "sim": the twin on a wall-clock timer; "serial": robot
-    run_config: str = ""                 # RunConfig YAML shared by the nodes ("" = defaults)
-    auto_reset: bool = True              # start the next episode by itself when one ends
-    max_episodes: int = 0                # idle after this many episodes; states go on (0 = never)
-    eval_every: int = 5                  # every N-th episode is a noise-free evaluation (0 never)
-    realtime_priority: int = 0           # SCHED_FIFO priority of the node's threads (0 = normal)
-    wait_for_subscribers: int = 0        # hold the first tick until joint states have this many
-    diagnostics_period_s: float = 1.0    # /diagnostics publication period
+    backend: str = param("sim", '"sim": the twin on a wall-clock timer; "serial": robot')
+    run_config: str = param("", 'RunConfig YAML shared by the nodes ("" = defaults)')
+    auto_reset: bool = param(True, "start the next episode by itself when one ends")
+    max_episodes: int = param(0, "idle after this many episodes; states go on (0 = never)")
+    eval_every: int = param(5, "every N-th episode is a noise-free evaluation (0 never)")
+    realtime_priority: int = param(0, "SCHED_FIFO priority of the node's threads (0 = normal)")
+    wait_for_subscribers: int = param(0, "hold the first tick until joint states have this many")
+    diagnostics_period_s: float = param(1.0, "/diagnostics publication period")
 
     def __post_init__(self) -> None:
         _require(self.wait_for_subscribers >= 0, "wait_for_subscribers",
@@ -48,11 +44,11 @@ class BridgeParams:
 class ExecutorParams:
     """The executor node: plays one buffered action per joint state."""
 
-    run_config: str = ""                 # RunConfig YAML (task.period_s, task.max_voltage_v)
-    out_of_bounds: str = "clamp"         # plan efforts beyond V_max: "clamp" (count) | "refuse"
-    fallback_voltage_v: float = 0.0      # sent on a tick no plan covers (a gap); only 0 V
-    realtime_priority: int = 0           # SCHED_FIFO priority of the node's threads (0 = normal)
-    diagnostics_period_s: float = 1.0    # /diagnostics publication period
+    run_config: str = param("", "RunConfig YAML (task.period_s, task.max_voltage_v)")
+    out_of_bounds: str = param("clamp", 'plan efforts beyond V_max: "clamp" (count) | "refuse"')
+    fallback_voltage_v: float = param(0.0, "sent on a tick no plan covers (a gap); only 0 V")
+    realtime_priority: int = param(0, "SCHED_FIFO priority of the node's threads (0 = normal)")
+    diagnostics_period_s: float = param(1.0, "/diagnostics publication period")
 
     def __post_init__(self) -> None:
         _check_realtime_priority(self.realtime_priority)
@@ -69,13 +65,14 @@ class ExecutorParams:
 class PlannerParams:
     """The planner node: d-step MPC on every d-th joint state, one inference at a time."""
 
-    run_config: str = ""                 # RunConfig YAML (algorithm, d, planner, model, td3)
-    checkpoint: str = ""                 # start weights ("" = untrained until /rthcp/checkpoint)
-    calibration_plans: int = 50          # plans timed at start-up when delay_steps is 0
-    calibration_margin: float = 1.5      # d = H_e,min(margin * T_i p99): the live graph is busier
-    explore_without_episode: bool = True  # before any episode record: training (noise on)
-    realtime_priority: int = 0           # SCHED_FIFO priority of the node's threads (0 = normal)
-    diagnostics_period_s: float = 1.0    # /diagnostics publication period
+    run_config: str = param("", "RunConfig YAML (algorithm, d, planner, model, td3)")
+    checkpoint: str = param("", 'start weights ("" = untrained until /rthcp/checkpoint)')
+    calibration_plans: int = param(50, "plans timed at start-up when delay_steps is 0")
+    calibration_margin: float = param(1.5,
+                                      "d = H_e,min(margin * T_i p99): the live graph is busier")
+    explore_without_episode: bool = param(True, "before any episode record: training (noise on)")
+    realtime_priority: int = param(0, "SCHED_FIFO priority of the node's threads (0 = normal)")
+    diagnostics_period_s: float = param(1.0, "/diagnostics publication period")
 
     def __post_init__(self) -> None:
         _check_realtime_priority(self.realtime_priority)
@@ -91,15 +88,15 @@ class PlannerParams:
 class RecorderParams:
     """The recorder node: raw messages into a rosbag2 mcap bag."""
 
-    output: str = "runs/bags"            # parent directory; each run records output/<bag_name>
-    bag_name: str = ""                   # "" = rthcp_<YYYYmmdd_HHMMSS>
-    topics: list[str] = field(
-        default_factory=lambda: list(MESSAGE_TYPES))  # topics recorded: the graph's at once,
-    #                                                   others once they have a publisher
-    max_bag_duration_s: float = 30.0     # close a split after this long (0 = never)
-    split_on_episode: bool = True        # also split just before each episode start record
-    chunk_duration_s: float = 1.0        # a crash loses at most about this much data
-    diagnostics_period_s: float = 1.0    # /diagnostics publication period
+    output: str = param("runs/bags", "parent directory; each run records output/<bag_name>")
+    bag_name: str = param("", '"" = rthcp_<YYYYmmdd_HHMMSS>')
+    topics: list[str] = param(
+        factory=lambda: list(MESSAGE_TYPES),
+        help="topics recorded: the graph's at once, others once they have a publisher")
+    max_bag_duration_s: float = param(30.0, "close a split after this long (0 = never)")
+    split_on_episode: bool = param(True, "also split just before each episode start record")
+    chunk_duration_s: float = param(1.0, "a crash loses at most about this much data")
+    diagnostics_period_s: float = param(1.0, "/diagnostics publication period")
 
     def __post_init__(self) -> None:
         _require(len(self.topics) > 0 and all(t.startswith("/") for t in self.topics),
@@ -114,15 +111,15 @@ class RecorderParams:
 class LearnerParams:
     """The learner node: bags in, checkpoints out."""
 
-    run_config: str = ""                 # RunConfig YAML (model, td3, schedule)
-    bag_dir: str = "runs/bags"           # a bag directory, or a directory of bag directories
-    checkpoint_dir: str = "runs/checkpoints"  # where checkpoints are written (atomically)
-    poll_period_s: float = 1.0           # how often the bag directory is scanned
-    stale_split_s: float = 10.0          # an unfinished split untouched this long counts (crash)
-    announce_period_s: float = 10.0      # at most one new checkpoint per this long
-    keep_checkpoints: int = 5            # older checkpoint files are deleted
-    nice: int = 10                       # added niceness: the planner and bridge come first
-    diagnostics_period_s: float = 1.0    # /diagnostics publication period
+    run_config: str = param("", "RunConfig YAML (model, td3, schedule)")
+    bag_dir: str = param("runs/bags", "a bag directory, or a directory of bag directories")
+    checkpoint_dir: str = param("runs/checkpoints", "where checkpoints are written (atomically)")
+    poll_period_s: float = param(1.0, "how often the bag directory is scanned")
+    stale_split_s: float = param(10.0, "an unfinished split untouched this long counts (crash)")
+    announce_period_s: float = param(10.0, "at most one new checkpoint per this long")
+    keep_checkpoints: int = param(5, "older checkpoint files are deleted")
+    nice: int = param(10, "added niceness: the planner and bridge come first")
+    diagnostics_period_s: float = param(1.0, "/diagnostics publication period")
 
     def __post_init__(self) -> None:
         _positive(self, "poll_period_s", "stale_split_s", "announce_period_s",
@@ -136,64 +133,11 @@ class LearnerParams:
 
 
 def describe_fields(cls: type) -> dict[str, str]:
-    """Field name -> its ``# comment`` in the class source (the parameter description).
-
-    The comment may sit on any line of the field (a default written over several lines),
-    and goes on over the comment-only lines right below whose text is aligned under it
-    (``#`` at the field's indent, then spaces); the parts are joined with spaces. A field
-    without a comment gets ``generated_description``, which the tests refuse for every
-    node parameter.
-    """
-    names = {f.name for f in dataclasses.fields(cls)}
-    parts: dict[str, list[str]] = {}
-    try:
-        source = textwrap.dedent(inspect.getsource(cls))
-        tokens = list(tokenize.generate_tokens(io.StringIO(source).readline))
-    except (OSError, TypeError, tokenize.TokenError, IndentationError):
-        tokens = []
-    depth = 0
-    line_start = True       # the next code token opens a statement
-    current = None          # the field whose statement (or comment below it) is being read
-    in_statement = False
-    comment_col = None      # column of the field's first comment
-    last_line = 0           # the line a continuation comment must directly follow
-    for i, tok in enumerate(tokens):
-        if tok.type in (tokenize.INDENT, tokenize.DEDENT, tokenize.NEWLINE):
-            depth += {tokenize.INDENT: 1, tokenize.DEDENT: -1}.get(tok.type, 0)
-            line_start = True
-            if tok.type == tokenize.NEWLINE and current is not None:
-                in_statement, last_line = False, tok.start[0]
-            else:
-                current = None
-            continue
-        if tok.type == tokenize.COMMENT:
-            if current is None:
-                continue
-            body = tok.string[1:]
-            if in_statement:
-                parts[current].append(body.strip())
-                comment_col = tok.start[1] if comment_col is None else comment_col
-                continue
-            text_col = tok.start[1] + 1 + len(body) - len(body.lstrip())
-            if comment_col is not None and tok.start[0] == last_line + 1 \
-                    and text_col >= comment_col:
-                parts[current].append(body.strip())
-                last_line = tok.start[0]
-            else:
-                current = None
-            continue
-        if tok.type in (tokenize.NL, tokenize.ENDMARKER):
-            continue
-        if line_start:
-            line_start = False
-            current, in_statement, comment_col = None, False, None
-            if depth == 1 and tok.type == tokenize.NAME and tok.string in names \
-                    and i + 1 < len(tokens) and tokens[i + 1].string == ":":
-                current, in_statement = tok.string, True
-                parts[current] = []
+    """Field name -> its description: the ``help`` of its ``config.param`` field, or
+    ``generated_description`` for a field declared without one (which the tests refuse for
+    every node parameter)."""
     hints = typing.get_type_hints(cls)
-    descriptions = {name: " ".join(p for p in texts if p) for name, texts in parts.items()}
-    return {f.name: descriptions.get(f.name) or generated_description(f.name, hints[f.name])
+    return {f.name: f.metadata.get("help") or generated_description(f.name, hints[f.name])
             for f in dataclasses.fields(cls)}
 
 
@@ -214,7 +158,7 @@ class NodeParameter:
     name: str            # dotted: "diagnostics_period_s", "task.period_s", "safety.max_voltage_v"
     default: Any
     type_name: str       # the field's annotation: "float", "list[str]"
-    description: str     # the field's comment (describe_fields)
+    description: str     # the field's help (describe_fields)
     group: str           # "node": its Params; "run": a RunConfig field; "extra": extra_sections
 
 

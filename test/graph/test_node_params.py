@@ -6,11 +6,11 @@ import dataclasses
 import pytest
 
 from rthcp_core.config import (ConfigError, RunConfig, SafetyConfig, SerialConfig, TaskConfig,
-                               from_dict)
-from rthcp_core.graph.node_params import (BridgeParams, ExecutorParams, LearnerParams, PlannerParams,
-                                    RecorderParams, describe_fields, generated_description, merge,
-                                    parameter_table, require_known, unflatten)
-
+                               from_dict, param)
+from rthcp_core.graph.node_params import (BridgeParams, ExecutorParams, LearnerParams,
+                                          PlannerParams, RecorderParams, describe_fields,
+                                          generated_description, merge, parameter_table,
+                                          require_known, unflatten)
 
 
 @pytest.mark.parametrize("cls, values, name", [
@@ -55,32 +55,23 @@ def test_no_node_parameter_falls_back_to_the_generated_description():
 
 
 @dataclasses.dataclass
-class _Commented:
-    """A class with every comment layout describe_fields reads."""
+class _Described:
+    """A class with each kind of field describe_fields reads."""
 
-    plain: int = 1                 # one line
-    wrapped: float = 2.0           # a comment that goes on
-    #                                over two more lines,
-    #                                aligned under it
-    spread: list[int] = dataclasses.field(
-        default_factory=lambda: [1, 2])  # on the last line of the field
-    bare: str = ""
-    # a section comment, not aligned: no field's
-    after: bool = True             # after the section comment
-
-    def method(self) -> None:
-        plain = 3                  # a local, not the field
-        del plain
+    plain: int = param(1, "one line")
+    listed: list[int] = param(factory=lambda: [1, 2], help="a mutable default")
+    bare: str = ""                 # a comment is no description
+    untold: float = dataclasses.field(default=0.5)
 
 
-def test_describe_fields_joins_continued_comments_and_reads_multi_line_fields():
-    described = describe_fields(_Commented)
+def test_describe_fields_reads_each_fields_help_and_generates_the_rest():
+    described = describe_fields(_Described)
     assert described == {
         "plain": "one line",
-        "wrapped": "a comment that goes on over two more lines, aligned under it",
-        "spread": "on the last line of the field",
+        "listed": "a mutable default",
         "bare": "bare (str)",                       # generated_description("bare", str)
-        "after": "after the section comment"}
+        "untold": "untold (float)"}
+    assert _Described().listed == [1, 2] and _Described().listed is not _Described().listed
     assert generated_description("bare", str) == "bare (str)"
     assert generated_description("xs", list[int]) == "xs (list[int])"
     serial = describe_fields(SerialConfig)
