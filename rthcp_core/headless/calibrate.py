@@ -218,7 +218,7 @@ def bench_plan(cfg: PlannerConfig | None = None, *, task: TaskConfig | None = No
                pending_steps: int = 2, seed: int = 0) -> dict[str, Any]:
     """Planner latency vs its floor, measured interleaved in one run (JSON-able dict).
 
-    ``ratio`` = planner p99 / floor p50, the issue's criterion (<= 1.25 at the paper's
+    ``ratio`` = planner p99 / floor p50, the target (<= 1.25 at the paper's
     settings); ``ratio_p50`` compares medians and ``ratio_p99`` tails (on a loaded machine
     the floor's own p99 / p50 can exceed 1.25). Networks and model carry untrained weights:
     the cost of a plan does not depend on their values.

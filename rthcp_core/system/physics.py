@@ -62,7 +62,7 @@ def coefficients(p: FurutaParams | Coefficients, like=None) -> Coefficients:
 
 
 def motor_torque(voltage_v, theta_dot, p: FurutaParams | Coefficients):
-    """Motor torque on the rotor, tau = k_t (-V - k_m theta_dot) / R_m (facts.md sign)."""
+    """Motor torque on the rotor, tau = k_t (-V - k_m theta_dot) / R_m (the paper's sign, docs/paper.md)."""
     c = coefficients(p, theta_dot)
     return c.volt_torque * voltage_v - c.emf_torque * theta_dot
 

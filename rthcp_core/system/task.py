@@ -28,7 +28,7 @@ def _components(state, dim: int):
 
 
 def reward(state, action, dim: int = -1):
-    """r = exp(-0.5 c) in (0, 1] (facts.md); ``state`` (..., 4), ``action`` (...,).
+    """r = exp(-0.5 c) in (0, 1] (docs/paper.md); ``state`` (..., 4), ``action`` (...,).
 
     Everywhere in rthcp a transition (s_t, a_t, s_{t+1}) pays ``reward(s_{t+1}, a_t)``: the
     state the action led to, which is what the robot can measure after the tick. ``dim``

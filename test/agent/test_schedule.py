@@ -98,7 +98,7 @@ def test_checkpoint_round_trip_resumes_networks_and_data(tmp_path):
 
 
 def test_checkpoint_round_trip_keeps_the_learner_counters(tmp_path):
-    """summary.json reports these; a resumed run used to count from zero again."""
+    """summary.json reports these: a resumed run goes on counting, not from zero."""
     learner = Learner(_config())
     _fill(learner, 350)
     learner.between_episodes(350)
@@ -117,7 +117,7 @@ def test_checkpoint_round_trip_keeps_the_learner_counters(tmp_path):
 
 def test_a_run_extended_past_its_budget_resumes_its_replay():
     """The buffer is sized from total_steps, so `--steps 30000` after a 20k run has a bigger
-    one; resuming used to fail on the capacity mismatch (and a shorter budget too)."""
+    one; resuming keeps the old replay whole in it, and for a shorter budget too."""
     source = Learner(_config(total_steps=20_000))
     _fill(source, 40)
     for total_steps in (30_000, 5_000):
@@ -129,8 +129,8 @@ def test_a_run_extended_past_its_budget_resumes_its_replay():
 
 
 def test_checkpoint_round_trip_continues_the_learner_random_streams(tmp_path):
-    """Batch sampling and imagination noise went on from the seed's first draws after a
-    resume (the batches of the run's first updates again), not from where they stopped."""
+    """After a resume, batch sampling and imagination noise go on from where they stopped,
+    not from the seed's first draws (the batches of the run's first updates again)."""
     learner = Learner(_config())
     _fill(learner, 350)
     learner.between_episodes(350)                  # draws from both streams

@@ -1,6 +1,6 @@
 """Sample efficiency on the twin: RT-HCP vs TD3, steps to return 300, final control quality.
 
-Full study (the issue's target: 3 seeds, d = calibrated and d = 2, all unmodeled effects on):
+Full study (the target: 3 seeds, d = calibrated and d = 2, all unmodeled effects on):
 
     .venv/bin/python test/benchmarks/bench_learning.py --seeds 0 1 2 --delays 0 2
 

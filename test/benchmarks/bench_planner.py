@@ -2,7 +2,7 @@
 thread): latency vs the floor 3 x (actor + critic1 + critic2) on 500 states, timed
 interleaved in the same run; then the paper's Table I (T_i per H^p).
 
-Run: pytest -s test/benchmarks/bench_planner.py. The issue's target is p99 <= 12 ms and
+Run: pytest -s test/benchmarks/bench_planner.py. The target is p99 <= 12 ms and
 p99 / floor <= 1.25 (``ratio``). Set RTHCP_BENCH_COMPILE=0 to skip the torch.compile runs
 (each compiles for about a minute on a 2-core machine before it is timed).
 """

@@ -1,7 +1,7 @@
 """Serial-path speed (run: pytest -s test/benchmarks/bench_protocol.py).
 
 Prints: parser throughput in State frames/s against what 1 kHz control needs (target: at
-least 10x), encode + parse latency of one State frame, and the issue's latency target as it
+least 10x), encode + parse latency of one State frame, and the latency target as it
 is stated: device State frame -> JointState published. The firmware emulator runs in its
 own process (as the firmware is on its own chip) and serves a real pty; the bridge node
 (rthcp_ros.bridge_node.BridgeNode, backend serial, with its executor spinning) runs in this
@@ -14,7 +14,7 @@ process. Per tick it reports, on the one system-wide monotonic clock:
                split into parse (frame -> Sample returned by read()), tick (safety, episode
                bookkeeping) and publish (message and rclpy publish)
 
-RTHCP_BENCH_TICKS sets the number of ticks (default 3000 = 60 s; the issue's 0-missed-ticks
+RTHCP_BENCH_TICKS sets the number of ticks (default 3000 = 60 s; the 0-missed-ticks
 target is stated for 15000). RTHCP_BENCH_RT=50 gives the bridge its realtime_priority (the
 shipped config/bridge.yaml uses 50); the default 0 is normal priority. RTHCP_BENCH_SPIN_S
 sets serial.spin_before_state_s (default 0: the bridge blocks in select). The pty latency is

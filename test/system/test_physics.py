@@ -28,7 +28,7 @@ def test_displaced_pendulum_is_pulled_back_to_hanging(alpha):
 
 
 def test_positive_voltage_turns_the_rotor_negative():
-    """facts.md sign convention: tau = k_t (-V - k_m theta_dot) / R_m."""
+    """The paper's sign convention: tau = k_t (-V - k_m theta_dot) / R_m."""
     tau = physics.motor_torque(1.0, 0.0, P)
     theta_ddot, _ = physics.accelerations(0.0, 0.0, 0.0, tau, 0.0, P)
     assert tau < 0.0 and theta_ddot < 0.0

@@ -1,4 +1,4 @@
-"""rthcp_core.system.task: the reward, termination, reset draw and policy features (facts.md)."""
+"""rthcp_core.system.task: the reward, termination, reset draw and policy features (docs/paper.md)."""
 from __future__ import annotations
 
 import math
@@ -15,7 +15,7 @@ UPRIGHT = np.array([0.0, math.pi, 0.0, 0.0])
 
 def _facts_reward(theta: float, alpha: float, theta_dot: float, alpha_dot: float,
                   a: float) -> float:
-    """facts.md, written out term by term."""
+    """The paper's reward, written out term by term."""
     c = ((1 + math.cos(alpha)) ** 2 + math.sin(alpha) ** 2 + 0.5 * (math.cos(theta) - 1) ** 2
          + 5e-4 * theta_dot ** 2 + 2.5e-4 * alpha_dot ** 2 + 1e-5 * a ** 2)
     return math.exp(-0.5 * c)
