@@ -17,7 +17,8 @@ task:
   reset_noise: 0.1
   rotor_limit_cos: -0.4
   success_return: 300.0
-  velocity_estimate: midpoint    # or filter: the robot's velocity filter, the paper's state (README)
+  velocity_estimate: midpoint    # or filter: the robot's velocity filter, the paper's state
+  #                                (docs/design.md, "Rates from the midpoint estimator")
 
 physics:
   rotor_length_m: 0.085
@@ -69,7 +70,7 @@ td3:
   actor_lr: 0.001
   critic_lr: 0.001
   gamma: 0.99
-  tau: 0.01            # the paper's is 0.005 (README, "Target-network rate")
+  tau: 0.01            # the paper's is 0.005 (docs/design.md, "Target-network rate")
   policy_noise: 0.2
   noise_clip: 0.5
   policy_delay: 2
@@ -77,7 +78,8 @@ td3:
   exploration_noise_start: 0.5
   exploration_noise_end: 0.1
   exploration_decay_steps: 15000
-  # not in the paper: keeps the actor's tanh out of saturation (README, TD3); 0 = off
+  # not in the paper: keeps the actor's tanh out of saturation; 0 = off
+  # (docs/design.md, "Actor saturation guard")
   actor_preactivation_l2: 0.001
 
 planner:
@@ -105,7 +107,7 @@ schedule:
   imagination_every: 1000
   imagination_rollouts: 256
   imagination_horizon: 10
-  imagination_updates: 1000   # the paper gives no count (README, "Imagined updates")
+  imagination_updates: 1000   # the paper gives no count (docs/design.md, "Imagined updates")
   eval_every: 2500
   eval_episodes: 5
   final_eval_episodes: 10

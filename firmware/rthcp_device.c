@@ -1,6 +1,6 @@
 /*
  * rthcp_device.c: frames, parser and device state machine of the rthcp serial protocol,
- * version 1. See rthcp_device.h for the API and README.md ("Serial protocol") for the
+ * version 1. See rthcp_device.h for the API and docs/protocol.md for the
  * specification; rthcp_core/emulator.py is the behavioural reference for the device.
  *
  * Written for 8-bit MCUs too: int may be 16 bits, so every shift and product that can
@@ -244,7 +244,7 @@ static void parser_drop(rthcp_parser_t *p, uint8_t n)
     p->skipped_bytes += n;
 }
 
-/* Refusing a candidate drops only its start byte (README, "Resynchronisation"): a valid
+/* Refusing a candidate drops only its start byte (docs/protocol.md, "Resynchronisation"): a valid
  * frame that began inside the refused bytes is then still found. */
 static void parser_refuse(rthcp_parser_t *p)
 {

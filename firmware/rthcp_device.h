@@ -1,6 +1,6 @@
 /*
- * rthcp_device: the firmware side of the rthcp serial protocol, version 1 (README.md,
- * "Serial protocol (version 1)"), as portable C99.
+ * rthcp_device: the firmware side of the rthcp serial protocol, version 1 (docs/protocol.md),
+ * as portable C99.
  *
  * No malloc, no hardware, no OS calls: the caller owns every struct, passes the time in,
  * reads the encoders, drives the motor and moves bytes. The same file therefore runs on a
@@ -8,7 +8,7 @@
  *
  * Three layers, each usable alone:
  *   - frames: rthcp_crc16, rthcp_encode, rthcp_decode_payload
- *   - rthcp_parser_t: bytes in any chunking -> whole messages, with the README's
+ *   - rthcp_parser_t: bytes in any chunking -> whole messages, with docs/protocol.md's
  *     refusal and resynchronisation rule
  *   - rthcp_device_t: the device's state machine (session, Config, clamp, watchdog, tick)
  *
@@ -190,7 +190,7 @@ void rthcp_device_init(rthcp_device_t *dev, const rthcp_device_info_t *info,
 void rthcp_device_receive(rthcp_device_t *dev, const uint8_t *data, size_t len,
                           uint64_t now_us);
 
-/* One tick, in the README's order: the encoders were just read (the arguments); choose
+/* One tick, in docs/protocol.md's order: the encoders were just read (the arguments); choose
  * the output (the latest Command, or 0 V without a valid Config or after the watchdog
  * tripped); send the State carrying it. Returns the voltage, mV, to drive the motor with
  * until the next tick. state_out (may be NULL) receives the State that was sent. */

@@ -1,6 +1,6 @@
 """A firmware emulator: the pendulum's microcontroller, on a pseudo-terminal, driving the twin.
 
-It behaves as the README's "Serial protocol" section says the firmware must: it streams a State every tick of its
+It behaves as docs/protocol.md says the firmware must: it streams a State every tick of its
 own 50 Hz clock, answers Hello and Config, applies Commands (clamped to the configured
 maximum) and zeroes the motor when commands stop for watchdog_ms. It can also misbehave
 on request (``FaultInjection``): corrupt or drop frames, add garbage or delay, stop

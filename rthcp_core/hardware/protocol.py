@@ -1,4 +1,4 @@
-"""The host <-> firmware wire protocol (the README section "Serial protocol" is its specification).
+"""The host <-> firmware wire protocol (docs/protocol.md is its specification).
 
 Pure: bytes in, messages out, no I/O. A frame is
 
@@ -360,7 +360,7 @@ class StreamParser:
                 msg = decode_payload(kind, bytes(buf[pos + HEADER_SIZE:body_end]))
             except (ValueError, struct.error):   # InvalidInput is a ValueError
                 stats.malformed += 1              # refused like a bad CRC: a frame may hide
-                self._skip(1)                     # inside it (the README's rule)
+                self._skip(1)                     # inside it (docs/protocol.md)
                 pos += 1
                 continue
             out.append(msg)

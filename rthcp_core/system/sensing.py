@@ -81,8 +81,8 @@ class MidpointVelocityEstimator:
     """Rates at the newest encoder angles from the last two, advanced with the prior.
 
     A finite difference of two angles (or any filter of one) is the mean rate over the
-    tick: the rate half a tick ago. Balancing at d >= 2 is lost on that lag (BENCHMARKS.md,
-    "what loses d = 2"). This estimator takes the finite difference as the rate at the
+    tick: the rate half a tick ago. Balancing at d >= 2 is lost on that lag (docs/design.md,
+    "Rates from the midpoint estimator"). This estimator takes the finite difference as the rate at the
     tick's midpoint and adds half a tick of the analytic prior's acceleration there, under
     the voltage commanded over the tick. What is left is the prior's error over half a
     tick and the encoders' quantisation: on the twin the mean rate error is about a third

@@ -218,7 +218,7 @@ def test_homing_refuses_a_non_finite_state():
     ((0.0, 0.0, 31.0, 0.0), (1.9, 0.0, 1.0, 0.0)),   # velocity limit; slow, but 1.9 > 1.5
 ])
 def test_a_trip_rearms_only_with_the_rotor_back_inside_and_the_speeds_low(trip, one_condition):
-    """README: a trip stays until the rotor is within rotor_rearm_rad AND the speeds are
+    """docs/design.md (Safety): a trip stays until the rotor is within rotor_rearm_rad AND the speeds are
     below half their limits, whichever limit tripped."""
     safety = layer()
     reason = safety.check_state(trip[:2], trip[2:])

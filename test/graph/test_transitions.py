@@ -282,8 +282,8 @@ def test_one_far_future_stamp_does_not_make_the_next_episodes_states_old():
                                                  (2.0, False)])
 def test_a_transition_joins_stamps_one_period_apart_within_a_quarter_period(gap_periods,
                                                                              joined):
-    """What the README states (it said the chain broke only at a gap over 1.5 dt): a
-    1.3 dt gap already breaks it."""
+    """Stamps within a quarter period of one period apart join; a 1.3 dt gap already breaks
+    the chain (not only one over 1.5 dt)."""
     builder = TransitionBuilder(TaskConfig())
     stamps = [T0, T0 + DT_NS, T0 + DT_NS + int(gap_periods * DT_NS)]
     stamps.append(stamps[-1] + DT_NS)

@@ -162,7 +162,7 @@ def test_crc_good_but_invalid_payload_is_malformed():
 
 
 def test_a_valid_frame_inside_a_crc_good_malformed_frame_is_found():
-    """README: such a frame is refused like a bad CRC, dropping only its start byte; a
+    """docs/protocol.md: such a frame is refused like a bad CRC, dropping only its start byte; a
     Hello whose name holds a Command frame (0xA5 is not printable) hides that Command."""
     command = encode(Command(9, 300))
     payload = bytes([1, 0, 1, 0]) + command + b"\0" * (proto.NAME_SIZE - len(command))

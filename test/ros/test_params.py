@@ -29,8 +29,8 @@ def test_a_serial_tick_other_than_the_control_period_is_refused(graph):
 
 
 def test_descriptions_say_what_the_nodes_do():
-    """--help shows these: the bridge raises every thread (common.set_realtime, as README's
-    Priorities says), and a planner without a checkpoint plans with untrained networks
+    """--help shows these: the bridge raises every thread (common.set_realtime, as docs/design.md
+    says), and a planner without a checkpoint plans with untrained networks
     at once rather than waiting for one."""
     from rthcp_core.graph.node_params import BridgeParams, PlannerParams, describe_fields
 
