@@ -12,8 +12,9 @@ ticking, so nothing downstream sees a gap), then executor and planner, then the 
 (it closes its bag), and the learner last (it writes its final checkpoint). It then draws
 the learning curve from the learner's episodes.csv and writes ``DIR/summary.json``.
 
-The nodes run in their own session, so a terminal Ctrl-C reaches only this process and the
-shutdown order holds; if this process dies, the kernel sends them SIGTERM.
+The nodes start and stop through ``rthcp_ros.launcher``: they run in their own session, so
+a terminal Ctrl-C reaches only this process and the shutdown order holds; if this process
+dies, the kernel sends them SIGTERM. The watching node is the launcher's Probe.
 
 Running it again on the same DIR continues learning: the learner resumes from the bags and
 its newest checkpoint there, and the planner starts from that checkpoint.
@@ -24,12 +25,9 @@ import argparse
 import csv
 import json
 import math
-import os
 import random
 import shutil
 import signal
-import socket
-import subprocess
 import sys
 import threading
 import time
@@ -38,7 +36,10 @@ from datetime import datetime
 from pathlib import Path
 from typing import Any, Iterable, Mapping
 
-REPO = Path(__file__).resolve().parents[1]
+from rthcp_core.graph.diagnostics import parse_status
+from rthcp_ros import launcher
+from rthcp_ros.launcher import summary_from_log, validate_domain_id
+
 NODES = ("recorder", "learner", "executor", "planner", "bridge")   # start order
 STOP_ORDER = ("bridge", "executor", "planner", "recorder", "learner")
 STOP_TIMEOUT_S = {"bridge": 20.0, "executor": 20.0, "planner": 20.0, "recorder": 30.0,
@@ -48,27 +49,6 @@ DOMAIN_RANGE = (100, 200)
 
 
 # ---------------------------------------------------------------------------- pure parts
-
-def parse_value(text: str) -> Any:
-    """A /diagnostics KeyValue string (rthcp_core.graph.diagnostics.format_value) -> Python value."""
-    if text == "true":
-        return True
-    if text == "false":
-        return False
-    try:
-        number = float(text)
-    except ValueError:
-        return text
-    if math.isfinite(number) and number == int(number) and "." not in text \
-            and "e" not in text.lower():
-        return int(number)
-    return number
-
-
-def parse_status(name: str, pairs: Iterable[tuple[str, str]]) -> tuple[str, dict[str, Any]]:
-    """``("rthcp/planner", [(key, value), ...])`` -> ``("planner", {key: parsed value})``."""
-    return name.split("/")[-1], {key: parse_value(value) for key, value in pairs}
-
 
 def _number(value: Any) -> float | None:
     """A finite float, or None for missing, non-numeric and NaN values."""
@@ -99,7 +79,11 @@ class LiveState:
     _last_ended: int = -1
 
     def on_status(self, name: str, pairs: Iterable[tuple[str, str]]) -> None:
-        node, values = parse_status(name, pairs)
+        """One DiagnosticStatus as its name and (key, text) pairs."""
+        self.on_values(*parse_status(name, pairs))
+
+    def on_values(self, node: str, values: dict[str, Any]) -> None:
+        """One node's parsed /diagnostics values (the launcher's Probe hands them so)."""
         self.diagnostics[node] = values
         if node == "bridge":
             self._bridge_return(values)
@@ -245,18 +229,6 @@ def summary_text(summary: Mapping[str, Any]) -> str:
         f"{_fmt(summary['recorder']['dropped'])}"])
 
 
-def summary_from_log(text: str) -> dict[str, Any] | None:
-    """The last ``SUMMARY {json}`` line a node printed at shutdown."""
-    found = None
-    for line in text.splitlines():
-        if line.startswith("SUMMARY "):
-            try:
-                found = json.loads(line[len("SUMMARY "):])
-            except ValueError:
-                pass
-    return found
-
-
 def plot_learning_curve(rows: list[dict[str, Any]], path: Path, threshold: float = 300.0
                         ) -> Path:
     """Return of every learned episode vs the learner's real transitions at that point.
@@ -280,84 +252,12 @@ def plot_learning_curve(rows: list[dict[str, Any]], path: Path, threshold: float
                              "episode return", legend_loc="upper left")
 
 
-def validate_domain_id(value: int) -> int:
-    if not 0 <= value <= 232:
-        raise ValueError(f"--domain-id {value}: must be in 0..232")
-    return value
-
-
-def pick_domain_id(rng: random.Random) -> int:
-    """A random domain in 100..200 whose first participant's unicast port is free here."""
-    low, high = DOMAIN_RANGE
-    candidate = rng.randint(low, high)
-    for _ in range(20):
-        port = 7400 + 250 * candidate + 10   # RTPS: participant 0's unicast discovery port
-        with socket.socket(socket.AF_INET, socket.SOCK_DGRAM) as sock:
-            try:
-                sock.bind(("127.0.0.1", port))
-                return candidate
-            except OSError:
-                pass
-        candidate = rng.randint(low, high)
-    return candidate
-
-
 # ---------------------------------------------------------------------------- processes
 
-def _parent_death_hook():
-    """A pre-exec hook that makes the child get SIGTERM when the demo dies (Linux
-    prctl PR_SET_PDEATHSIG); resolved here, because the child may not import after fork."""
-    try:
-        import ctypes
-        prctl = ctypes.CDLL("libc.so.6", use_errno=True).prctl
-    except (OSError, AttributeError):
-        return None
-    return lambda: prctl(1, int(signal.SIGTERM))
-
-
-@dataclass
-class NodeProcess:
-    name: str
-    popen: subprocess.Popen
-    log_path: Path
-    stopped_by_us: bool = False
-    killed: bool = False
-
-    def log(self) -> str:
-        try:
-            return self.log_path.read_text(errors="replace")
-        except OSError:
-            return ""
-
-    def running(self) -> bool:
-        return self.popen.poll() is None
-
-    def stop(self, timeout_s: float) -> int:
-        """SIGINT (the node's clean shutdown), then SIGKILL after ``timeout_s``."""
-        self.stopped_by_us = True
-        if self.running():
-            self.popen.send_signal(signal.SIGINT)
-            try:
-                self.popen.wait(timeout_s)
-            except subprocess.TimeoutExpired:
-                self.killed = True
-                self.popen.kill()
-                self.popen.wait()
-        return self.popen.returncode
-
-
-def start_node(node: str, params: list[str], log_dir: Path, env: Mapping[str, str]
-               ) -> NodeProcess:
-    cmd = [sys.executable, "-m", f"rthcp_ros.{node}_node", "--ros-args",
-           "--params-file", str(REPO / "config" / f"{node}.yaml")]
-    for param in params:
-        cmd += ["-p", param]
-    log_path = log_dir / f"{node}.log"
-    with open(log_path, "w") as out:
-        popen = subprocess.Popen(cmd, cwd=REPO, env=dict(env), stdout=out,
-                                 stderr=subprocess.STDOUT, stdin=subprocess.DEVNULL,
-                                 start_new_session=True, preexec_fn=_parent_death_hook())
-    return NodeProcess(node, popen, log_path)
+def pick_domain_id(rng: random.Random) -> int:
+    """A random domain in DOMAIN_RANGE that no participant on this machine uses yet."""
+    low, high = DOMAIN_RANGE
+    return launcher.pick_domain_id(iter(lambda: rng.randint(low, high), None))
 
 
 def node_params(output: Path, bag_name: str, planner_checkpoint: Path | None,
@@ -379,58 +279,6 @@ def node_params(output: Path, bag_name: str, planner_checkpoint: Path | None,
         for node in ("bridge", "executor", "planner", "learner"):
             params[node].append(f"run_config:={run_config.resolve()}")
     return params
-
-
-class Monitor:
-    """The demo's own node: /diagnostics and /rthcp/episode into a LiveState."""
-
-    def __init__(self, domain_id: int, live: LiveState) -> None:
-        import rclpy
-        from diagnostic_msgs.msg import DiagnosticArray
-        from rclpy.executors import SingleThreadedExecutor
-        from rclpy.signals import SignalHandlerOptions
-        from std_msgs.msg import String
-
-        from rthcp_ros import common
-
-        self.live = live
-        self._lock = threading.Lock()
-        self.context = rclpy.Context()
-        rclpy.init(context=self.context, domain_id=domain_id,
-                   signal_handler_options=SignalHandlerOptions.NO)
-        self.node = rclpy.create_node("demo_graph_monitor", context=self.context)
-        self.node.create_subscription(DiagnosticArray, common.DIAGNOSTICS, self._on_diag,
-                                      common.DIAGNOSTICS_QOS)
-        self.node.create_subscription(String, common.EPISODE, self._on_episode,
-                                      common.EPISODE_QOS)
-        self.executor = SingleThreadedExecutor(context=self.context)
-        self.executor.add_node(self.node)
-        self._thread = threading.Thread(target=self._spin, name="demo-monitor", daemon=True)
-        self._thread.start()
-
-    def _spin(self) -> None:
-        try:
-            self.executor.spin()
-        except Exception:  # noqa: BLE001 - the context goes away at close
-            pass
-
-    def _on_diag(self, msg) -> None:
-        with self._lock:
-            for status in msg.status:
-                self.live.on_status(status.name, [(kv.key, kv.value) for kv in status.values])
-
-    def _on_episode(self, msg) -> None:
-        with self._lock:
-            self.live.on_episode(msg.data)
-
-    def line(self, elapsed_s: float, width: int | None) -> str:
-        with self._lock:
-            return progress_line(elapsed_s, self.live, width)
-
-    def close(self) -> None:
-        self.executor.shutdown(timeout_sec=1.0)
-        self.node.destroy_node()
-        self.context.try_shutdown()
 
 
 # ---------------------------------------------------------------------------- the demo
@@ -460,6 +308,13 @@ class _Progress:
         print(text, flush=True)
 
 
+def _line(monitor: launcher.Probe, live: LiveState, elapsed_s: float, width: int | None
+          ) -> str:
+    """The progress line, read under the monitor's lock: its thread feeds ``live``."""
+    with monitor.lock:
+        return progress_line(elapsed_s, live, width)
+
+
 def run_demo(output: Path, minutes: float, domain_id: int, run_config: Path | None = None
              ) -> int:
     output = output.resolve()
@@ -483,8 +338,8 @@ def run_demo(output: Path, minutes: float, domain_id: int, run_config: Path | No
         stop.set()
 
     previous = {s: signal.signal(s, on_signal) for s in (signal.SIGINT, signal.SIGTERM)}
-    os.environ.setdefault("ROS_AUTOMATIC_DISCOVERY_RANGE", "LOCALHOST")
-    env = dict(os.environ, ROS_DOMAIN_ID=str(domain_id), PYTHONUNBUFFERED="1")
+    launcher.use_local_discovery()
+    env = launcher.node_env(domain_id)
     progress = _Progress()
     progress.say(f"rthcp demo: bridge (twin), executor, planner, recorder, learner in "
                  f"ROS_DOMAIN_ID={domain_id} for {minutes:g} min -> {output}")
@@ -494,22 +349,27 @@ def run_demo(output: Path, minutes: float, domain_id: int, run_config: Path | No
     progress.say(f"logs in {log_dir}; Ctrl-C stops the graph cleanly")
 
     live = LiveState()
-    procs: dict[str, NodeProcess] = {}
-    monitor: Monitor | None = None
+    procs: dict[str, launcher.NodeProcess] = {}
+    monitor: launcher.Probe | None = None
     failed: str | None = None
     t_launch = time.monotonic()
     t_control: float | None = None
     try:
         params = node_params(output, bag_name, planner_checkpoint, run_config)
         for node in NODES:   # before the monitor's threads exist: fork stays simple
-            procs[node] = start_node(node, params[node], log_dir, env)
-        monitor = Monitor(domain_id, live)   # /rthcp/episode is latched: nothing missed
+            procs[node] = launcher.start_node(node, params[node], log_dir / f"{node}.log",
+                                              env)
+        # /rthcp/episode is latched: nothing missed. Not the joint states: the bridge
+        # starts once its 3 subscribers (executor, planner, recorder) are there
+        monitor = launcher.Probe(domain_id, name="demo_graph_monitor",
+                                 watch=("diagnostics", "episode"), on_status=live.on_values,
+                                 on_episode=live.on_episode)
         deadline_s = minutes * 60.0
         while not stop.is_set():
             dead = [p for p in procs.values() if not p.running()]
             if dead:
                 failed = dead[0].name
-                reason["why"] = f"{failed} exited with {dead[0].popen.returncode}"
+                reason["why"] = f"{failed} exited with {dead[0].returncode}"
                 break
             now = time.monotonic()
             if t_control is None:
@@ -523,7 +383,7 @@ def run_demo(output: Path, minutes: float, domain_id: int, run_config: Path | No
             else:
                 if now - t_control >= deadline_s:
                     break
-                progress.show(lambda w: monitor.line(now - t_control, w))
+                progress.show(lambda w: _line(monitor, live, now - t_control, w))
             stop.wait(1.0)
     finally:
         control_s = 0.0 if t_control is None else time.monotonic() - t_control
@@ -542,11 +402,11 @@ def run_demo(output: Path, minutes: float, domain_id: int, run_config: Path | No
     rows = read_episode_rows(episodes_csv)
     png = plot_learning_curve(rows, output / "learning_curve.png")
     summary = summarize(final, rows, live, rows_before)
-    bad = {name: proc.popen.returncode for name, proc in procs.items()
-           if proc.killed or proc.popen.returncode != 0 or not final.get(name)}
+    bad = {name: proc.returncode for name, proc in procs.items()
+           if proc.killed or proc.returncode != 0 or not final.get(name)}
     for name in bad:
         tail = procs[name].log()[-1500:]
-        progress.say(f"--- {name} (exit {procs[name].popen.returncode}"
+        progress.say(f"--- {name} (exit {procs[name].returncode}"
                      f"{', killed after timeout' if procs[name].killed else ''}) ---\n{tail}")
     summary.update({
         "domain_id": domain_id, "minutes": minutes, "stopped_by": reason["why"],

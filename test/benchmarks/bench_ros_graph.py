@@ -1,4 +1,4 @@
-"""The live graph on the twin with the learner running (issue 3 targets); run:
+"""The live graph on the twin with the learner running (gap, jitter, latency targets); run:
 
     BENCH_TICKS=15000 .venv/bin/python -m pytest -s test/benchmarks/bench_ros_graph.py
 

@@ -23,7 +23,7 @@ rclpy.spin(node)
 
 def test_flush_publishers_waits_for_a_subscriber_to_acknowledge():
     """The last messages of a node that exits at once can be lost (the executor's final
-    commands were missing from the recorder's bag); run_node waits for the reliable
+    commands would be missing from the recorder's bag); run_node waits for the reliable
     subscribers' acknowledgements first. A subscriber stopped with SIGSTOP cannot
     acknowledge: the flush reports it, and succeeds once the subscriber runs again."""
     import rclpy
@@ -62,14 +62,14 @@ def test_flush_publishers_waits_for_a_subscriber_to_acknowledge():
         try:
             listener.wait(10)
         except subprocess.TimeoutExpired:   # a helper slow to shut DDS down, not the test's
-            listener.kill()                 # subject: it once took over 10 s on a loaded VM
+            listener.kill()                 # subject: it can take over 10 s on a loaded VM
             listener.wait()
         rclpy.try_shutdown(context=context)
 
 
 def test_an_episode_record_it_cannot_parse_is_logged_and_ignored():
-    """RecursionError from a deeply nested record escaped checked_episode_event and killed
-    the executor or planner (spin_once is not guarded)."""
+    """A RecursionError from a deeply nested record must not escape checked_episode_event:
+    it would kill the executor or planner (spin_once is not guarded)."""
     from types import SimpleNamespace
 
     from rthcp_ros import common

@@ -1,8 +1,10 @@
-"""`make demo` (the live graph): the pure parts (diagnostics parsing, progress line, summary) and the
-whole demo as real processes for about 25 s of control."""
+"""`make demo` (the live graph): the pure parts (live state, progress line, summary) and the
+whole demo as real processes for about 25 s of control. The /diagnostics parsing they rest on
+is tested in test/graph/test_diagnostics.py, the process handling in test_launcher.py."""
 from __future__ import annotations
 
 import json
+import random
 import subprocess
 import sys
 from pathlib import Path
@@ -11,25 +13,14 @@ import pytest
 
 from harness import REPO, new_domain_id
 from rthcp_core.graph.diagnostics import diagnostic_values
-from rthcp_ros.demo_graph import LiveState, main, node_params, parse_status, parse_value, \
-    plot_learning_curve, progress_line, read_episode_rows, summarize, summary_from_log, \
+from rthcp_ros.demo_graph import DOMAIN_RANGE, LiveState, main, node_params, \
+    pick_domain_id, plot_learning_curve, progress_line, read_episode_rows, summarize, \
     summary_text
+from rthcp_ros.launcher import summary_from_log
 
 
 def _status(node: str, **values):
     return f"rthcp/{node}", diagnostic_values(values)
-
-
-def test_parse_value_inverts_the_diagnostics_formatting():
-    pairs = diagnostic_values({"ticks": 1250, "p99": 51.23456, "ok": True, "off": False,
-                               "ret": float("nan"), "phase": "episode", "big": 1.5e6})
-    _, values = parse_status("rthcp/bridge", pairs)
-    assert values["ticks"] == 1250 and isinstance(values["ticks"], int)
-    assert values["p99"] == pytest.approx(51.23)
-    assert values["ok"] is True and values["off"] is False
-    assert values["ret"] != values["ret"]          # nan
-    assert values["phase"] == "episode" and values["big"] == pytest.approx(1.5e6)
-    assert parse_value("1e+03") == 1000.0 and isinstance(parse_value("1e+03"), float)
 
 
 def test_live_state_attributes_bridge_returns_to_train_and_eval_episodes():
@@ -50,6 +41,22 @@ def test_live_state_attributes_bridge_returns_to_train_and_eval_episodes():
     live.on_episode("not json")                                         # ignored
     live.on_episode("[" * 30_000 + "]" * 30_000)           # too deep for json: ignored too
     assert live.kinds == {0: "train", 1: "eval"}
+
+
+def test_live_state_takes_parsed_values_as_the_probe_hands_them():
+    live, parsed = LiveState(), LiveState()
+    live.on_status(*_status("bridge", episode=1, last_return=42.5, ticks=501))
+    parsed.on_values("bridge", {"episode": 1, "last_return": 42.5, "ticks": 501})
+    assert live.diagnostics == parsed.diagnostics == {
+        "bridge": {"episode": 1, "last_return": 42.5, "ticks": 501}}
+    assert live.last_return == parsed.last_return == {"train": 42.5}
+    assert parsed.returns_seen == 1 and parsed.value("bridge", "ticks") == 501
+
+
+def test_the_demo_picks_its_domain_in_its_range():
+    low, high = DOMAIN_RANGE
+    picked = {pick_domain_id(random.Random(seed)) for seed in range(5)}
+    assert all(low <= d <= high for d in picked) and len(picked) > 1, picked
 
 
 def test_progress_line_shows_every_field_and_fits_the_width():

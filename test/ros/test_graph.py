@@ -6,9 +6,9 @@ import time
 
 import numpy as np
 
-from rthcp_core.storage.checkpoint import checkpoint_path, save_checkpoint
-from rthcp_core.config import RunConfig
 from rthcp_core.agent.schedule import Learner
+from rthcp_core.config import RunConfig
+from rthcp_core.storage.checkpoint import checkpoint_path, save_checkpoint
 
 RUN_S = 20.0
 
@@ -34,7 +34,7 @@ def test_graph_runs_records_and_swaps_weights_without_gaps(graph, probe, tmp_pat
     graph.start("planner", "delay_steps:=0", *fast_planner)
     assert graph.wait_log("planner", "H_e,min"), graph.procs["planner"].log()
     # the bag must hold every command and plan from the first tick on, and DDS discovery
-    # can take seconds (once, 38 commands went unrecorded): wait for the recorder's match
+    # can take seconds (dozens of commands would go unrecorded): wait for the recorder's match
     # (commands: recorder + probe; plans: recorder + executor)
     assert probe.wait_for(lambda: _subscribers(probe, "executor", "command") >= 2
                           and _subscribers(probe, "planner", "plan") >= 2, 30, graph), \
@@ -61,7 +61,7 @@ def test_graph_runs_records_and_swaps_weights_without_gaps(graph, probe, tmp_pat
           f"p99 {executor['plan_latency_ms_p99']:.1f} ms, late plans {executor['plans_late']}")
     # every tick covered, the weight swap included; a machine that stalls a process for
     # longer than a tick or the plans past their d-tick cover (a loaded CI VM can: bridge
-    # jitter up to 64 ms seen) may lose a few ticks then, never more than 2 % of them
+    # jitter of up to 64 ms) may lose a few ticks then, never more than 2 % of them
     stalled = (bridge["jitter_ms_max"] > 20.0
                or executor["plan_latency_ms_p99"] > 20.0 * planner["d"])
     assert executor["gaps"] == 0 or (stalled and executor["gaps"] <= 0.02 * executor["played"]), \
