@@ -17,7 +17,6 @@ import signal
 import sys
 import threading
 import time
-import traceback
 from typing import Any, Callable, Mapping, Sequence
 
 import rclpy
@@ -33,6 +32,7 @@ from rclpy.qos import DurabilityPolicy, HistoryPolicy, QoSProfile, ReliabilityPo
 from rthcp_core.config import ConfigError, RunConfig, from_dict, load_config
 from rthcp_core.graph.diagnostics import diagnostic_values
 from rthcp_core.messages import EpisodeEvent, joint_state_sample, stamp_to_ns
+from rthcp_core.graph.threads import start_thread
 from rthcp_core.graph.node_params import NodeParameter, merge, parameter_table, require_known, unflatten
 from rthcp_core.topics import CHECKPOINT, COMMAND, DIAGNOSTICS, EPISODE, JOINT_STATES, PLAN
 from rthcp_core.validation import InvalidInput
@@ -265,21 +265,9 @@ def exit_request(node: Node) -> ExitRequest:
 def start_worker(node: Node, target: Callable[[], None], name: str) -> threading.Thread:
     """Start a daemon thread running ``target``; an exception escaping it is logged with its
     traceback and ends the node (EXIT_WORKER_FAILED), instead of a live process whose work
-    silently stopped. ``target`` does its own cleanup (the bridge zeroes the motor) first."""
-    def run() -> None:
-        try:
-            target()
-        except BaseException as err:  # noqa: BLE001 - reported, and the node ends
-            reason = f"{name} thread failed: {type(err).__name__}: {err}"
-            try:
-                node.get_logger().fatal(f"{reason}\n{traceback.format_exc()}")
-            except Exception:  # noqa: BLE001 - logging after shutdown: stderr still works
-                print(reason, file=sys.stderr, flush=True)
-            exit_request(node).request(EXIT_WORKER_FAILED, reason)
-
-    thread = threading.Thread(target=run, name=name, daemon=True)
-    thread.start()
-    return thread
+    silently stopped (``rthcp_core.graph.threads.start_thread``)."""
+    return start_thread(target, name, lambda _level, text: node.get_logger().fatal(text),
+                        lambda reason: exit_request(node).request(EXIT_WORKER_FAILED, reason))
 
 
 def run_node(prog: str, summary: str, params_cls: type, run_sections: Sequence[str],

@@ -17,10 +17,8 @@ healthy.
 """
 from __future__ import annotations
 
-import sys
 import threading
 import time
-import traceback
 from dataclasses import dataclass
 from typing import Any, Callable, Sequence
 
@@ -33,17 +31,14 @@ from rthcp_core.config import ConfigError, RunConfig
 from rthcp_core.graph.diagnostics import Rolling
 from rthcp_core.graph.node_params import PlannerParams
 from rthcp_core.graph.planner_logic import DecisionJob, PlannerLogic, networks_from_payload
+from rthcp_core.graph.threads import Log, RequestExit, start_thread
 from rthcp_core.messages import EpisodeEvent, plan_points
 from rthcp_core.storage.checkpoint import CheckpointError, load_checkpoint
 from rthcp_core.validation import InvalidInput
 
-#: ``log(level, text)``: level "info", "warning", "error" or "fatal"
-Log = Callable[[str, str], None]
 #: ``publish(stamp_ns, points)``: the plan from the state stamped ``stamp_ns``, as
 #: (time_from_start_s, effort_v) points
 Publish = Callable[[int, Sequence[tuple[float, float]]], None]
-#: ``request_exit(reason)``: end the node, a thread of the worker died
-RequestExit = Callable[[str], None]
 #: ``(model, agent, training_step) -> controller``: ``make_controller`` for the run
 ControllerFactory = Callable[[Any, Any, Callable[[], int]], Any]
 #: ``calibrate.decision_times``: T_i (s) of timed decisions
@@ -51,27 +46,6 @@ DecisionTimes = Callable[..., Sequence[float]]
 
 #: the graph's other nodes start at the same time: calibration attempts are spread out
 CALIBRATION_PAUSE_S = 2.0
-
-
-def start_thread(target: Callable[[], None], name: str, log: Log,
-                 request_exit: RequestExit) -> threading.Thread:
-    """Start a daemon thread running ``target``; an exception escaping it is logged
-    (fatal, with its traceback) and passed on as ``request_exit(reason)``, instead of a
-    live process whose work silently stopped."""
-    def run() -> None:
-        try:
-            target()
-        except BaseException as err:  # noqa: BLE001 - reported, and the node ends
-            reason = f"{name} thread failed: {type(err).__name__}: {err}"
-            try:
-                log("fatal", f"{reason}\n{traceback.format_exc()}")
-            except Exception:  # noqa: BLE001 - logging after shutdown: stderr still works
-                print(reason, file=sys.stderr, flush=True)
-            request_exit(reason)
-
-    thread = threading.Thread(target=run, name=name, daemon=True)
-    thread.start()
-    return thread
 
 
 def start_networks(run: RunConfig, checkpoint: str) -> tuple[Any, Any, int, int]:

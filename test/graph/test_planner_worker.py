@@ -12,8 +12,7 @@ from rthcp_core.agent.schedule import Learner
 from rthcp_core.config import ConfigError, RunConfig, from_dict
 from rthcp_core.graph import planner_worker
 from rthcp_core.graph.node_params import PlannerParams
-from rthcp_core.graph.planner_worker import PlannerWorker, choose_delay, start_networks, \
-    start_thread
+from rthcp_core.graph.planner_worker import PlannerWorker, choose_delay, start_networks
 from rthcp_core.messages import EpisodeEvent
 from rthcp_core.storage.checkpoint import checkpoint_path, save_checkpoint
 
@@ -379,19 +378,6 @@ def test_a_calibrated_worker_warms_up_and_plans_with_the_measured_d(harness):
 
 
 # ---------------------------------------------------------------- threads
-
-
-def test_a_thread_that_dies_is_logged_and_requests_the_exit():
-    logs: list = []
-    exits: list = []
-
-    def target():
-        raise ValueError("bad state")
-
-    start_thread(target, "planner-worker", lambda *line: logs.append(line),
-                 exits.append).join(WAIT_S)
-    assert exits == ["planner-worker thread failed: ValueError: bad state"]
-    assert logs[0][0] == "fatal" and logs[0][1].startswith(exits[0] + "\nTraceback")
 
 
 def test_stop_ends_both_threads(harness):
