@@ -48,7 +48,7 @@ from sensor_msgs.msg import JointState
 from std_msgs.msg import Float64MultiArray, String
 from std_srvs.srv import Trigger
 
-from rthcp_core.storage.bag import JointStateFrame
+from rthcp_core.storage.cdr import JointStateFrame
 from rthcp_core.graph.bridge_logic import BridgeLogic
 from rthcp_core.config import ConfigError, SafetyConfig, SerialConfig
 from rthcp_core.graph.diagnostics import Rolling, TickJitter

@@ -2,10 +2,10 @@
 ``ros2 bag record -s mcap --max-bag-duration N``.
 
 Callbacks receive the serialized bytes (``raw=True``) and only queue them with their receive
-time; a writer thread appends them through rthcp_core.storage.bag.BagWriter, so the DDS side never
-waits for compression or the disk. A full queue drops (and counts) instead of blocking.
-Splits close after ``max_bag_duration_s`` and, with ``split_on_episode``, just before each
-episode start record, so a finished episode is complete in closed splits. Chunks are
+time; a writer thread appends them through rthcp_core.storage.bag_writer.BagWriter, so the DDS
+side never waits for compression or the disk. A full queue drops (and counts) instead of
+blocking. Splits close after ``max_bag_duration_s`` and, with ``split_on_episode``, just before
+each episode start record, so a finished episode is complete in closed splits. Chunks are
 closed about every ``chunk_duration_s``, so a crash loses at most about that much.
 """
 from __future__ import annotations
@@ -22,9 +22,10 @@ from pathlib import Path
 from rclpy.node import Node
 from rclpy.qos import DurabilityPolicy, QoSProfile, ReliabilityPolicy
 
-from rthcp_core.storage.bag import BagWriter, decode_episode_event, qos_profile_yaml
 from rthcp_core.config import ConfigError
 from rthcp_core.graph.node_params import RecorderParams
+from rthcp_core.storage.bag_writer import BagWriter, qos_profile_yaml
+from rthcp_core.storage.cdr import decode_episode_event
 from rthcp_core.topics import EPISODE, MESSAGE_TYPES
 from rthcp_core.validation import InvalidInput
 from rthcp_ros import common

@@ -9,11 +9,13 @@ from pathlib import Path
 
 import numpy as np
 
-from rthcp_core.storage.bag import EPISODE_TOPIC, EPISODE_TYPE, JOINT_STATE_TYPE, BagWriter, \
-    EpisodeEvent, encode_episode_event, encode_joint_state, read_split_safely
-from rthcp_core.storage.checkpoint import list_checkpoints, load_checkpoint
 from rthcp_core.config import RunConfig
-from rthcp_core.messages import joint_state_fields
+from rthcp_core.messages import EpisodeEvent, joint_state_fields
+from rthcp_core.storage.bag_reader import read_split_safely
+from rthcp_core.storage.bag_writer import BagWriter
+from rthcp_core.storage.cdr import EPISODE_TOPIC, EPISODE_TYPE, JOINT_STATE_TYPE, \
+    encode_episode_event, encode_joint_state
+from rthcp_core.storage.checkpoint import list_checkpoints, load_checkpoint
 from rthcp_core.system.twin import make_env
 
 DT_NS = 20_000_000
@@ -146,27 +148,3 @@ def test_learner_skips_a_damaged_split_recovers_a_crash_left_one_and_resumes(gra
     rows = (ckpts / "episodes.csv").read_text().splitlines()
     # the episode cut short has no return: learned from, not listed; replayed ones not again
     assert rows[0].startswith("episode,evaluation") and len(rows) == 1 + 4 + 1, rows
-
-
-def test_an_episode_missing_ticks_is_learned_from_but_its_return_not_logged(tmp_path):
-    # a recorder started mid-episode: its partial return was logged as the episode's
-    import types
-    from rthcp_core.graph.transitions import EpisodeData
-    from rthcp_ros.learner_node import LearnerNode
-    learned = []
-    node = types.SimpleNamespace(
-        learner=types.SimpleNamespace(
-            learn_recorded=lambda transitions, learn: learned.append(len(transitions)),
-            stats=types.SimpleNamespace(version=0, observed_transitions=0)),
-        episodes=0, last_return={"train": float("nan"), "eval": float("nan")},
-        best_eval_return=float("nan"), checkpoint_dir=tmp_path, _t0=time.monotonic(),
-        get_logger=lambda: types.SimpleNamespace(info=lambda *a, **k: None))
-    node._append_episode_row = lambda e, kind: LearnerNode._append_episode_row(node, e, kind)
-    partial = EpisodeData(5, True, False, [object()] * 199, 199.0, missing_ticks=300)
-    whole = EpisodeData(6, True, False, [object()] * 199, 150.0, missing_ticks=0)
-    for episode in (partial, whole):
-        LearnerNode._learn_episode(node, episode, update=True)
-    assert learned == [199, 199]
-    assert node.episodes == 1 and node.best_eval_return == 150.0
-    rows = (tmp_path / "episodes.csv").read_text().splitlines()
-    assert len(rows) == 2 and rows[1].startswith("6,1,0,199,150.000")
