@@ -1,17 +1,18 @@
 """What the bridge decides each tick, without ROS: the voltage the motor gets and the episodes.
 
 ``BridgeLogic`` owns the backend, the one ``SafetyLayer`` and the ``HomingRoutine``, and the
-episode state machine; ``rthcp_ros.bridge_node`` only times the ticks, stamps the states onto
-ROS time and publishes what this returns, so the unit tests run the code the robot runs.
+episode state machine; ``bridge_clock.BridgeTicker`` times the ticks and stamps the states
+onto ROS time, and ``rthcp_ros.bridge_node`` publishes what this returns, so the unit tests
+run the code the robot runs. ``make_backend`` builds the backend the parameters name.
 
-A tick, in the order the node runs it::
+A tick, in the order BridgeTicker runs it::
 
     begin_tick()          a pending reset starts: 0 V, the backend resets (sim) or homes
     read(timeout_s)       the next state (sim: steps the twin with the voltage written last)
     on_sample(sample, stamp_ns) -> TickOutcome
                           safety check, episode bookkeeping, homing, and the voltage to hold:
                           a change (a trip, a timeout, homing) is written at once
-    ...                   the node publishes outcome.start, the state, then
+    ...                   the ticker publishes outcome.start, the state, then
     keep_alive(voltage)   a device's unchanged voltage is written again (after the publish:
                           the joint state need not wait for a write that changes nothing)
     ...                   and outcome.end
@@ -34,9 +35,10 @@ rotor outwards past it. Between episodes no command reaches the motor.
 
 Threads: this class takes no lock. Its caller serialises every call, except ``read`` on a
 device backend (SerialBackend is thread-safe, and its read blocks for up to ``timeout_s``).
-The bridge node holds its one lock around each call: ``command`` and ``request_reset`` run
-in its executor thread, the tick in its tick thread. A sim ``read`` is made with the lock held,
-so a command arriving while the twin steps cannot be published as the voltage of that step.
+The bridge holds one lock around each call (bridge_clock's module doc): ``command`` and
+``request_reset`` run in the node's executor thread, the tick in BridgeTicker's thread. A sim
+``read`` is made with the lock held, so a command arriving while the twin steps cannot be
+published as the voltage of that step.
 """
 from __future__ import annotations
 
@@ -47,11 +49,11 @@ from typing import NamedTuple
 
 import numpy as np
 
-from rthcp_core.system import task as task_fn
-from rthcp_core.hardware.backends import Backend, Sample
-from rthcp_core.config import ConfigError, SafetyConfig, TaskConfig
-from rthcp_core.messages import EpisodeEvent
+from rthcp_core.config import ConfigError, RunConfig, SafetyConfig, SerialConfig, TaskConfig
 from rthcp_core.graph.safety import HomingRoutine, SafetyLayer
+from rthcp_core.hardware.backend import Backend, Sample, SimBackend
+from rthcp_core.messages import EpisodeEvent
+from rthcp_core.system import task as task_fn
 
 PHASES = ("start", "episode", "reset", "homing", "idle")
 #: TickOutcome.reason on the tick an episode ended without a trip: its command is dropped
@@ -69,6 +71,24 @@ def check_rotor_limits(task: TaskConfig, safety: SafetyConfig) -> None:
             f"safety.rotor_limit_rad = {safety.rotor_limit_rad!r}: must be >= the task's rotor "
             f"limit arccos(task.rotor_limit_cos = {task.rotor_limit_cos!r}) = {limit_rad:.4f} "
             "rad, else a safety trip ends episodes before the task's own termination")
+
+
+def make_backend(kind: str, run: RunConfig, safety: SafetyConfig,
+                 serial: SerialConfig) -> Backend:
+    """The bridge's backend, not yet opened: ``"sim"``, the run's twin (seeded as episode 0),
+    or ``"serial"``, the robot on ``serial.port``. The device ticks at ``serial.period_s``
+    and everything downstream counts task ticks, so the two periods must be equal."""
+    if kind == "sim":
+        from rthcp_core.system.twin import make_env
+        return SimBackend(env=make_env(run), seed=task_fn.episode_seed(run.seed, 0))
+    if kind != "serial":
+        raise ConfigError(f"backend = {kind!r}: must be 'sim' or 'serial'")
+    from rthcp_core.hardware.serial_backend import SerialBackend
+    if serial.period_s != run.task.period_s:
+        raise ConfigError(f"serial.period_s = {serial.period_s!r}: must equal "
+                          f"task.period_s ({run.task.period_s}), the control period")
+    return SerialBackend(serial, safety.max_voltage_v,
+                         velocity_estimate=run.task.velocity_estimate, params=run.physics)
 
 
 class ResetReply(NamedTuple):

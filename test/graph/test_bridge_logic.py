@@ -9,9 +9,10 @@ import numpy as np
 import pytest
 
 from rthcp_core.system import task as task_fn
-from rthcp_core.hardware.backends import Sample, SimBackend
-from rthcp_core.graph.bridge_logic import EPISODE_ENDED, BridgeLogic, check_rotor_limits
-from rthcp_core.config import ConfigError, SafetyConfig, TaskConfig
+from rthcp_core.hardware.backend import Sample, SimBackend
+from rthcp_core.graph.bridge_logic import (EPISODE_ENDED, BridgeLogic, check_rotor_limits,
+                                           make_backend)
+from rthcp_core.config import ConfigError, RunConfig, SafetyConfig, SerialConfig, TaskConfig
 from rthcp_core.graph.safety import COMMAND_TIMEOUT, OVER_VOLTAGE, ROTOR_LIMIT, VELOCITY_LIMIT
 
 REST = (0.0, 0.0, 0.0, 0.0)
@@ -374,3 +375,32 @@ def test_the_shipped_bridge_config_is_consistent():
 def test_episode_seed_is_one_rule():
     assert task_fn.episode_seed(3, 5) == 3 * 100_003 + 5
     assert len({task_fn.episode_seed(s, e) for s in range(4) for e in range(1000)}) == 4000
+
+
+# --------------------------------------------------------------------------- make_backend
+
+def test_make_backend_sim_is_the_runs_twin_seeded_as_episode_0():
+    run = RunConfig(seed=3)
+    sim = make_backend("sim", run, SafetyConfig(), SerialConfig())
+    assert isinstance(sim, SimBackend) and sim.period_s == run.task.period_s
+    twin = SimBackend(seed=task_fn.episode_seed(3, 0))
+    sim.open()
+    twin.open()
+    assert np.array_equal(sim.read(0.0).state, twin.read(0.0).state)
+
+
+def test_make_backend_serial_is_the_robot_unopened_with_the_safety_limit():
+    from rthcp_core.hardware import protocol as proto
+    from rthcp_core.hardware.serial_backend import SerialBackend
+    backend = make_backend("serial", RunConfig(), SafetyConfig(max_voltage_v=3.0),
+                           SerialConfig(port="/nonexistent/ttyACM9"))
+    assert isinstance(backend, SerialBackend) and backend.phase == "closed"
+    assert backend.requested_config.max_voltage_mv == proto.volts_to_mv(3.0)
+
+
+def test_make_backend_refuses_a_device_period_other_than_the_tasks():
+    with pytest.raises(ConfigError, match=r"serial.period_s = 0.01: must equal task.period_s "
+                                          r"\(0.02\)"):
+        make_backend("serial", RunConfig(), SafetyConfig(), SerialConfig(period_s=0.01))
+    with pytest.raises(ConfigError, match="backend = 'usb'"):
+        make_backend("usb", RunConfig(), SafetyConfig(), SerialConfig())

@@ -15,7 +15,8 @@ import time
 import numpy as np
 import pytest
 
-from rthcp_core.hardware.backends import DeviceError, ProtocolVersionError, SerialBackend
+from rthcp_core.hardware.backend import DeviceError, ProtocolVersionError
+from rthcp_core.hardware.serial_backend import SerialBackend
 from rthcp_core.graph.bridge_logic import BridgeLogic
 from rthcp_core.config import SafetyConfig, SerialConfig, TaskConfig
 from rthcp_core.hardware.emulator import FaultInjection, FirmwareEmulator, main

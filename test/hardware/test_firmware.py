@@ -17,7 +17,8 @@ from hypothesis import given, settings
 from hypothesis import strategies as st
 
 from rthcp_core.hardware import protocol as proto
-from rthcp_core.hardware.backends import ProtocolVersionError, SerialBackend
+from rthcp_core.hardware.backend import ProtocolVersionError
+from rthcp_core.hardware.serial_backend import SerialBackend
 from rthcp_core.config import SerialConfig
 from rthcp_core.hardware.emulator import HARDWARE_MAX_MV, _config_problem
 from rthcp_core.hardware.protocol import (Command, Config, Fault, FaultCode, Hello, State, StatusFlag,
@@ -280,7 +281,7 @@ def test_parser_on_random_bytes_agrees_with_python(lib, data):
 
 
 def test_a_frame_inside_the_bytes_a_false_start_claimed_is_found(lib):
-    """README: a valid frame is never lost to an earlier false start byte; it is found
+    """docs/protocol.md: a valid frame is never lost to an earlier false start byte; it is found
     once the bytes that false start claimed (here 3 + 50 + 2) have arrived."""
     command = encode(Command(5, -1200))
     data = bytes((0xA5, proto.MsgType.FAULT, 50)) + command + b"\0" * 41
@@ -291,7 +292,7 @@ def test_a_frame_inside_the_bytes_a_false_start_claimed_is_found(lib):
 
 
 def test_a_valid_frame_inside_a_crc_valid_malformed_frame_is_found(lib):
-    """README: a payload that is not a valid message is refused like a bad CRC, dropping
+    """docs/protocol.md: a payload that is not a valid message is refused like a bad CRC, dropping
     only its start byte. Here a Hello whose name holds a Command frame (0xA5 is not
     printable) passes its CRC; the C parser then finds the Command inside it, as
     StreamParser does."""

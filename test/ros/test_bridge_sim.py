@@ -1,5 +1,6 @@
 """The sim bridge in this process, its tick thread stopped and ticks driven by hand: what it
-publishes when a command arrives while the twin steps."""
+publishes when a command arrives while the twin steps, how it ends, what it reports. The tick
+thread's schedule and stamps without ROS are in test/graph/test_bridge_clock.py."""
 from __future__ import annotations
 
 import threading
@@ -44,7 +45,7 @@ def test_a_command_arriving_while_the_twin_steps_is_not_published_as_its_voltage
     bridge.logic.backend.read = read_with_a_late_command
     bridge._publish_state = lambda stamp_ns, state, applied_v: published.append(applied_v)
     for _ in range(5):
-        bridge._tick_once(0.0, time.monotonic())
+        bridge.ticks.tick_once(0.0, time.monotonic())
         late[-1].join()
     # the first sample is the reset state (no step, 0 V); each later one carries the voltage
     # its step was driven with - it carried the command that arrived during that step
@@ -53,7 +54,7 @@ def test_a_command_arriving_while_the_twin_steps_is_not_published_as_its_voltage
 
 
 def test_a_dead_tick_thread_leaves_0_v_and_an_error_on_diagnostics(bridge):
-    # it said OK ("episode 0") while no joint state was published any more
+    # not OK ("episode 0") once no joint state is published any more
     assert bridge.collect()[0] == bridge.diagnostics.OK
     bridge.logic.backend.write(2.0)
     bridge.logic.written_v = 2.0
@@ -72,20 +73,20 @@ def test_a_dead_tick_thread_leaves_0_v_and_an_error_on_diagnostics(bridge):
 
 
 def test_stopping_the_bridge_mid_episode_publishes_a_truncated_end_record(bridge):
-    # Ctrl-C published no end record: the learner kept the episode open, and the restarted
-    # bridge (numbering from 0 again) let it join the next run's episode of that number
+    # without an end record the learner keeps the episode open, and a restarted bridge
+    # (numbering from 0 again) lets it join the next run's episode of that number
     events, stamps = [], []
     bridge._publish_event = events.append
     bridge._publish_state = lambda stamp_ns, state, applied_v: stamps.append(stamp_ns)
     bridge.logic.phase = "start"                  # the next tick begins an episode
     for _ in range(5):
-        bridge._tick_once(0.0, time.monotonic())
+        bridge.ticks.tick_once(0.0, time.monotonic())
     assert [e.event for e in events] == ["start"]
     bridge.close()
     start, end = events
     assert (end.event, end.episode, end.terminated, end.truncated) == ("end", 0, False, True)
     assert end.stamp_ns == stamps[-1] and end.tick == start.tick + 4
-    bridge._end_running_episode("again")               # nothing is running any more
+    bridge.ticks.end_running_episode("again")          # nothing is running any more
     assert len(events) == 2
 
 
@@ -100,7 +101,7 @@ class _HomingRobot:
         pass
 
     def read(self, timeout_s):
-        from rthcp_core.hardware.backends import Sample
+        from rthcp_core.hardware.backend import Sample
         self.seq += 1
         return Sample(self.seq, self.seq * 0.02, self.seq * 0.02, self.seq * 0.02,
                       np.zeros(2), np.zeros(2), 0.0)
@@ -110,7 +111,7 @@ class _HomingRobot:
 
 
 def test_a_reset_call_while_homing_is_ignored_and_does_not_end_the_next_episode(bridge):
-    # the request survived homing: the next episode ended at its first tick
+    # a request kept through homing would end the next episode at its first tick
     from std_srvs.srv import Trigger
     bridge.logic.backend = _HomingRobot()
     events = []
@@ -121,62 +122,16 @@ def test_a_reset_call_while_homing_is_ignored_and_does_not_end_the_next_episode(
     for i in range(60):
         if i == 10 or (bridge.logic.phase == "homing" and len(answers) == 1):
             answers.append(bridge.on_reset(Trigger.Request(), Trigger.Response()).message)
-        bridge._tick_once(0.0, time.monotonic())
+        bridge.ticks.tick_once(0.0, time.monotonic())
     assert answers[0].startswith("episode 0 ends") and answers[1].startswith("ignored"), answers
     assert [(e.event, e.episode) for e in events] == [("start", 0), ("end", 0), ("start", 1)]
     assert bridge.logic.phase == "episode" and bridge.logic.episode_tick > 10
 
 
-def test_a_late_sim_tick_thread_catches_up_one_state_per_slot(bridge, monkeypatch):
-    # the executor and planner count ticks from stamps: stamped with the wake-up time, or
-    # with a schedule restarted after an overrun, a late thread made skipped ticks (720 and
-    # 1,673 dropped actions in a 15-minute demo on this stalling VM) though the twin had
-    # skipped nothing. Now the missed slots run at once, each stamped with its slot.
-    from rthcp_ros import bridge_node
-    stamps, wakes = [], []
-    bridge._publish_state = lambda stamp_ns, state, applied_v: stamps.append(stamp_ns)
-    clock = {"now": 100.0}
-    stall_at = {3: 0.065, 8: 0.3}                 # a 65 ms stall, then one past catch-up
-    monkeypatch.setattr(bridge_node.time, "monotonic", lambda: clock["now"])
-
-    def sleep(duration_s):
-        clock["now"] += duration_s + stall_at.pop(len(stamps), 0.0)
-
-    monkeypatch.setattr(bridge_node.time, "sleep", sleep)
-    tick_once = bridge._tick_once
-
-    def counted(timeout_s, wake_s, slot_s=None):
-        wakes.append(wake_s)
-        tick_once(timeout_s, wake_s, slot_s)
-        if len(stamps) == 14:
-            bridge._stop.set()
-
-    monkeypatch.setattr(bridge, "_tick_once", counted)
-    bridge._stop.clear()
-    bridge._run_ticks()
-    steps = np.round(np.diff(stamps) / 20_000_000).astype(int).tolist()
-    assert steps[:7] == [1] * 7                   # the 65 ms stall: caught up, slot by slot
-    assert min(np.diff(wakes[:8])) < 0.001        # ... the missed slots ran at once
-    assert steps[7] >= 15 and steps[8:] == [1] * 5  # 0.3 s: the schedule started over
-    assert bridge.schedule_restarts == 1
-
-
-def test_a_device_streaming_while_the_bridge_waits_for_subscribers_is_drained(bridge):
-    # nothing read the port while wait_for_subscribers held the first tick: the first
-    # ticks replayed the States the port had buffered meanwhile (or lost some to overflow)
-    import dataclasses
-    reads = []
-
-    class Streaming:
-        def read(self, timeout_s):
-            reads.append(timeout_s)
-            time.sleep(min(timeout_s, 0.02))
-            return object()
-
-    sim_params, sim_backend = bridge.params, bridge.logic.backend
-    bridge.params = dataclasses.replace(bridge.params, backend="serial")
-    bridge.logic.backend = Streaming()
-    bridge._idle_wait(0.1)
-    assert bridge.states_dropped_waiting == len(reads) >= 1   # every one read was dropped
-    bridge.params, bridge.logic.backend = sim_params, sim_backend
-    assert bridge.values(fresh=True)["states_dropped_waiting"] == len(reads)
+def test_the_node_reports_its_tick_threads_values(bridge):
+    bridge.ticks.states_dropped_waiting = 3
+    bridge.ticks.schedule.restarts = 2
+    values = bridge.values(fresh=True)
+    assert values["states_dropped_waiting"] == 3 and values["schedule_restarts"] == 2
+    assert values["backend"] == "sim" and values["realtime"] == bridge.realtime
+    assert bridge.ticks.simulated and bridge.ticks.lock is bridge._lock

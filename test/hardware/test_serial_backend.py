@@ -1,61 +1,21 @@
-"""Backends without hardware: the simulator, clocks, filter, serial errors.
+"""SerialBackend without hardware: its clock, rates, errors, and scripted ports.
 
-The serial backend against the firmware emulator over a pty is in test_emulator.py; the
-safety layer in front of every backend (bridge_logic.BridgeLogic) in test_bridge_logic.py.
+The serial backend against the firmware emulator over a pty is in test_emulator.py.
 """
 import math
-import threading
 import os
+import threading
 import time
 
 import numpy as np
 import pytest
 
-from rthcp_core.hardware import protocol as proto
-from rthcp_core.hardware.backends import Backend, DeviceClock, DeviceError, SerialBackend, SimBackend
 from rthcp_core.config import SerialConfig
+from rthcp_core.hardware import protocol as proto
+from rthcp_core.hardware.backend import DeviceError
+from rthcp_core.hardware.serial_backend import DeviceClock, SerialBackend
 from rthcp_core.system.sensing import VelocityFilter
 from rthcp_core.validation import InvalidInput
-
-
-def test_both_backends_implement_the_interface():
-    assert isinstance(SimBackend(), Backend)
-    assert isinstance(SerialBackend(), Backend)
-
-
-def test_sim_backend_returns_every_tick_once_and_applies_the_written_voltage():
-    sim = SimBackend(seed=3)
-    sim.open()
-    first = sim.read(0.0)
-    assert first.seq == 0 and first.device_time_s == 0.0 and first.applied_voltage_v == 0.0
-    assert first.state.shape == (4,)
-    sim.write(-2.0)                                  # -V drives theta positive
-    samples = [sim.read(0.0) for _ in range(10)]
-    assert [s.seq for s in samples] == list(range(1, 11))
-    assert samples[-1].device_time_s == pytest.approx(10 * 0.02)
-    assert samples[-1].applied_voltage_v == pytest.approx(-2.0, abs=1e-3)
-    assert samples[-1].angles_rad[0] > first.angles_rad[0] + 0.05
-    sim.close()
-    with pytest.raises(DeviceError, match="before open"):
-        sim.read(0.0)
-
-
-def test_sim_backend_reset_starts_a_new_episode_at_zero_volts():
-    sim = SimBackend(seed=0)
-    sim.open()
-    sim.read(0.0)
-    sim.write(3.0)
-    sim.read(0.0)
-    assert sim.reset(seed=1) is True
-    assert abs(sim.read(0.0).angles_rad[0]) <= 0.1     # the task's reset distribution
-    assert sim.read(0.0).applied_voltage_v == 0.0
-
-
-def test_sim_backend_refuses_non_finite_voltages():
-    sim = SimBackend()
-    sim.open()
-    with pytest.raises(InvalidInput, match="voltage_v"):
-        sim.write(math.nan)
 
 
 def test_device_clock_tracks_the_least_delayed_offset_and_drift():
@@ -441,8 +401,8 @@ class _BlockingPort(ScriptedPort):
 
 def test_an_outage_seen_by_a_write_during_a_stall_still_reconnects():
     """write() in another thread (the bridge's command callback) fails while read() judges
-    the same silence a stall: the stall used to overwrite the write's outage, leaving the
-    backend 'stalled' with no port, never reconnecting."""
+    the same silence a stall: the stall must not overwrite the write's outage, which would
+    leave the backend 'stalled' with no port, never reconnecting."""
     port = _BlockingPort(_states(range(3)))
     spare = ScriptedPort(_states([500], t0_us=500 * 20_000))
     backend, opened = _scripted_backend([port, spare], stall_timeout_s=0.5,
@@ -537,8 +497,8 @@ def test_serial_midpoint_rates_are_the_twins_for_the_same_counts_and_voltages():
 
 def test_close_from_another_thread_while_read_waits_stays_closed():
     """close() while read() waits in the other thread: the reader's wake-up on the released
-    port used to count an outage, reopen a port, handshake and stream; 'closed' is final."""
-    from rthcp_core.hardware import backends
+    port counts no outage and reopens no port (no handshake, no stream); 'closed' is final."""
+    from rthcp_core.hardware import serial_backend
     first = ScriptedPort(_states([0]))
     second = ScriptedPort(_states([60], t0_us=60 * 20_000))
     backend, opened = _scripted_backend([first, second], stall_timeout_s=5.0,
@@ -562,14 +522,15 @@ def test_close_from_another_thread_while_read_waits_stays_closed():
     assert backend.phase == "closed" and len(opened) == 1 and second.configs == 0
     backend.write(2.0)                               # dropped, as on any closed backend
     assert first.commands == [0] and second.commands == []
-    assert backend.diagnostics()["writes_dropped"] == 1 and backend not in backends._LIVE
+    assert backend.diagnostics()["writes_dropped"] == 1 and backend not in serial_backend._LIVE
     with pytest.raises(DeviceError, match="before open"):
         backend.read(0.05)
 
 
 def test_close_landing_inside_a_write_stays_closed():
     """write() passed its phase check, then another thread's close() released the port:
-    the failed send used to leave 'disconnected', and the next read() reconnected."""
+    the failed send must not leave 'disconnected', from where the next read() would
+    reconnect."""
     first = ScriptedPort(_states([0]))
     second = ScriptedPort(_states([60], t0_us=60 * 20_000))
     backend, opened = _scripted_backend([first, second])
