@@ -266,7 +266,7 @@ def start_worker(node: Node, target: Callable[[], None], name: str) -> threading
     """Start a daemon thread running ``target``; an exception escaping it is logged with its
     traceback and ends the node (EXIT_WORKER_FAILED), instead of a live process whose work
     silently stopped (``rthcp_core.graph.threads.start_thread``)."""
-    return start_thread(target, name, lambda _level, text: node.get_logger().fatal(text),
+    return start_thread(target, name, node.get_logger(),
                         lambda reason: exit_request(node).request(EXIT_WORKER_FAILED, reason))
 
 

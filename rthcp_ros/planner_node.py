@@ -72,7 +72,7 @@ class PlannerNode(Node):
         self.period_s = self.run.task.period_s
         self.refused_states = 0
         # the start networks, d (fixed or calibrated) and the warm-up, before subscribing
-        self.worker = PlannerWorker(self.run, self.params, self._publish, self._log,
+        self.worker = PlannerWorker(self.run, self.params, self._publish, self.get_logger(),
                                     self._request_exit)
         self.delay_steps = self.worker.delay_steps
 
@@ -92,18 +92,6 @@ class PlannerNode(Node):
 
     def _publish(self, stamp_ns: int, points: Sequence[tuple[float, float]]) -> None:
         self.plan_pub.publish(plan_message(stamp_ns, points))
-
-    def _log(self, level: str, text: str) -> None:
-        # one call per severity: rclpy refuses another severity from the same call site
-        logger = self.get_logger()
-        if level == "info":
-            logger.info(text)
-        elif level == "warning":
-            logger.warning(text)
-        elif level == "error":
-            logger.error(text)
-        else:
-            logger.fatal(text)
 
     def _request_exit(self, reason: str) -> None:
         common.exit_request(self).request(common.EXIT_WORKER_FAILED, reason)

@@ -9,9 +9,9 @@ state's stamp; the loader reads an announced checkpoint and stages its networks,
 worker swaps in between two decisions, never during one. A checkpoint it cannot use is
 refused with a warning naming it, and the old weights stay.
 
-What needs ROS comes in as callables: ``publish(stamp_ns, points)`` with the plan's
-(time_from_start_s, effort_v) points, ``log(level, text)`` with level "info", "warning",
-"error" or "fatal", and ``request_exit(reason)`` when a thread dies (an error outside one
+What needs ROS comes in as arguments: ``publish(stamp_ns, points)`` with the plan's
+(time_from_start_s, effort_v) points, a ``logger`` (``graph.threads.Logger``: the node's),
+and ``request_exit(reason)`` when a thread dies (an error outside one
 decision): a planner that no longer plans, or no longer takes new weights, must not look
 healthy.
 """
@@ -31,7 +31,7 @@ from rthcp_core.config import ConfigError, RunConfig
 from rthcp_core.graph.diagnostics import Rolling
 from rthcp_core.graph.node_params import PlannerParams
 from rthcp_core.graph.planner_logic import DecisionJob, PlannerLogic, networks_from_payload
-from rthcp_core.graph.threads import Log, RequestExit, start_thread
+from rthcp_core.graph.threads import Logger, RequestExit, start_thread
 from rthcp_core.messages import EpisodeEvent, plan_points
 from rthcp_core.storage.checkpoint import CheckpointError, load_checkpoint
 from rthcp_core.validation import InvalidInput
@@ -66,7 +66,7 @@ def start_networks(run: RunConfig, checkpoint: str) -> tuple[Any, Any, int, int]
     return model, agent, int(meta.get("version", 0)), int(meta.get("step", 0))
 
 
-def choose_delay(run: RunConfig, controller: Any, plans: int, margin: float, log: Log,
+def choose_delay(run: RunConfig, controller: Any, plans: int, margin: float, logger: Logger,
                  times: DecisionTimes | None = None,
                  pause_s: float = CALIBRATION_PAUSE_S) -> int:
     """d for the live graph: 1 for TD3 (RunConfig refuses d > 1 there), the run's
@@ -76,7 +76,7 @@ def choose_delay(run: RunConfig, controller: Any, plans: int, margin: float, log
     if run.algorithm == "td3":
         return 1
     if run.delay_steps > 0:             # RunConfig refuses d > planner.horizon
-        log("info", f"d = {run.delay_steps} (fixed by delay_steps)")
+        logger.info(f"d = {run.delay_steps} (fixed by delay_steps)")
         return run.delay_steps
     from rthcp_core.headless.calibrate import calibrated_delay, decision_times, format_table, \
         table_row
@@ -86,13 +86,13 @@ def choose_delay(run: RunConfig, controller: Any, plans: int, margin: float, log
     def measure() -> dict:
         row = table_row(times(controller, n=plans, pending_steps=2, warmup=5, seed=run.seed),
                         cfg.horizon, period_s)
-        log("info", f"calibration (Table I), P={cfg.population} I={cfg.iterations} "
+        logger.info(f"calibration (Table I), P={cfg.population} I={cfg.iterations} "
                     f"threads={cfg.threads} dtype={cfg.dtype}, {row['n']} plans:\n"
                     f"{format_table([row])}")
         return row
 
     d, _ = calibrated_delay(measure, cfg.horizon, period_s, margin, pause_s=pause_s)
-    log("info", f"-> d = H_e,min({margin} x T_i p99) = {d} ({d * period_s * 1e3:.0f} ms)")
+    logger.info(f"-> d = H_e,min({margin} x T_i p99) = {d} ({d * period_s * 1e3:.0f} ms)")
     return d
 
 
@@ -128,14 +128,14 @@ class PlannerWorker:
     whichever is further.
     """
 
-    def __init__(self, run: RunConfig, params: PlannerParams, publish: Publish, log: Log,
+    def __init__(self, run: RunConfig, params: PlannerParams, publish: Publish, logger: Logger,
                  request_exit: RequestExit, controller_for: ControllerFactory | None = None,
                  times: DecisionTimes | None = None) -> None:
         self.run = run
         self.params = params
         self.period_s = run.task.period_s
         self._publish = publish
-        self._log = log
+        self.log = logger
         self._request_exit = request_exit
         # version -1: the initial, untrained networks; learner_step: that checkpoint's step
         model, agent, self.version, self.learner_step = start_networks(run, params.checkpoint)
@@ -147,7 +147,7 @@ class PlannerWorker:
         self.hybrid = self.controller.planner
         self.plan_times_ms = Rolling()
         self.delay_steps = choose_delay(run, self.controller, params.calibration_plans,
-                                        params.calibration_margin, log, times)
+                                        params.calibration_margin, logger, times)
         self.warm_up()
 
         self.logic = PlannerLogic(self.delay_steps, self.period_s, fallback_action=0.0)
@@ -217,8 +217,8 @@ class PlannerWorker:
         """Start the worker and the loader threads (after the node's realtime priority is
         set: they inherit it)."""
         self._threads = [
-            start_thread(self.work, "planner-worker", self._log, self._request_exit),
-            start_thread(self.load_loop, "planner-loader", self._log, self._request_exit)]
+            start_thread(self.work, "planner-worker", self.log, self._request_exit),
+            start_thread(self.load_loop, "planner-loader", self.log, self._request_exit)]
 
     def stop(self, timeout_s: float = 2.0) -> None:
         """End both threads, waiting up to ``timeout_s`` for each."""
@@ -251,8 +251,8 @@ class PlannerWorker:
                                                        expected=self.run)
         except Exception as err:  # noqa: BLE001 - any bad file: old weights, node alive
             self.swap_failures += 1
-            self._log("warning", f"checkpoint {path} not loaded, keeping version "
-                                 f"{self.version}: {type(err).__name__}: {err}")
+            self.log.warning(f"checkpoint {path} not loaded, keeping version "
+                             f"{self.version}: {type(err).__name__}: {err}")
             return False
         self.load_ms.add((time.perf_counter() - t0) * 1e3)
         with self._cond:
@@ -278,8 +278,8 @@ class PlannerWorker:
                 self._decide(job)
             except Exception as err:  # noqa: BLE001 - log, keep the node alive, no plan sent
                 self.decision_failures += 1
-                self._log("error", f"decision at tick {job.decision.tick} failed: "
-                                   f"{type(err).__name__}: {err}")
+                self.log.error(f"decision at tick {job.decision.tick} failed: "
+                               f"{type(err).__name__}: {err}")
             finally:
                 with self._cond:
                     self.schedule.done()
@@ -292,7 +292,7 @@ class PlannerWorker:
         self.controller.set_networks(staged.model, staged.agent)
         self.version, self.learner_step = staged.version, staged.step
         self.swaps += 1
-        self._log("info", f"planning with checkpoint version {staged.version} ({staged.path})")
+        self.log.info(f"planning with checkpoint version {staged.version} ({staged.path})")
 
     def _decide(self, job: _Job) -> None:
         self._swap_if_staged()               # between decisions only

@@ -1,8 +1,8 @@
 """The real pendulum's microcontroller behind the bridge's ``backend.Backend`` interface.
 
-``SerialBackend`` speaks the protocol of the README to the firmware: handshake, Config push,
-streaming States mapped to angles and rates (the task's estimator), sequence-gap
-accounting, and reconnection with backoff when the port vanishes. Every way out of it
+``SerialBackend`` speaks the protocol of docs/protocol.md to the firmware: handshake,
+Config push, streaming States mapped to angles and rates (the task's estimator),
+sequence-gap accounting, and reconnection with backoff when the port vanishes. Every way out of it
 commands 0 V first. ``DeviceClock`` maps each State's device time onto the host's
 time.monotonic; the bridge maps that onto ROS time (``graph.bridge_clock.RosClock``).
 """
@@ -84,7 +84,7 @@ def _zero_all_at_exit() -> None:
 
 
 class SerialBackend:
-    """The real pendulum's microcontroller on a serial port (README, "Serial protocol").
+    """The real pendulum's microcontroller on a serial port (docs/protocol.md).
 
     Phases: "closed" -> "hello" -> "config" -> "streaming". An I/O error (the port vanished)
     moves to "disconnected", from where ``read`` reopens the port with exponential backoff.

@@ -15,6 +15,7 @@ from rthcp_core.graph.node_params import PlannerParams
 from rthcp_core.graph.planner_worker import PlannerWorker, choose_delay, start_networks
 from rthcp_core.messages import EpisodeEvent
 from rthcp_core.storage.checkpoint import checkpoint_path, save_checkpoint
+from recording_logger import RecordingLogger
 
 DT = 0.02
 DT_NS = 20_000_000
@@ -87,16 +88,13 @@ class Harness:
             return self.controller
 
         self.worker = PlannerWorker(run or _run(delay_steps=2), params or PlannerParams(),
-                                    self.publish, self.log, self.exits.append,
+                                    self.publish, RecordingLogger(self.logs, self.logged.release),
+                                    self.exits.append,
                                     controller_for=make, times=times)
 
     def publish(self, stamp_ns, points) -> None:
         self.plans.append((stamp_ns, list(points)))
         self.published.release()
-
-    def log(self, level: str, text: str) -> None:
-        self.logs.append((level, text))
-        self.logged.release()
 
     def wait_plans(self, n: int) -> None:
         for _ in range(n):
@@ -334,24 +332,24 @@ def test_calibration_picks_d_from_the_measured_times():
     run = _run(seed=7)
     times, calls = _times([0.020] * 19 + [0.025])               # p99 ~ 25 ms
     controller = FakeController()
-    d = choose_delay(run, controller, 20, 1.5, lambda *line: logs.append(line), times)
+    d = choose_delay(run, controller, 20, 1.5, RecordingLogger(logs), times)
     assert d == 2                                                # int(1.5 x 25 / 20) + 1
     assert calls == [(controller, {"n": 20, "pending_steps": 2, "warmup": 5, "seed": 7})]
     assert logs[0][1].startswith("calibration (Table I), P=500 I=") and ", 20 plans:\n" \
         in logs[0][1]
     assert logs[-1] == ("info", "-> d = H_e,min(1.5 x T_i p99) = 2 (40 ms)")
     times, _ = _times([0.050] * 20)
-    assert choose_delay(run, controller, 20, 1.5, lambda *line: None, times) == 4
+    assert choose_delay(run, controller, 20, 1.5, RecordingLogger(), times) == 4
 
 
 def test_calibration_measures_again_after_a_stall_and_refuses_a_horizon_too_short():
     run = _run()
     times, calls = _times([0.5] * 20, [0.01] * 20)               # a stall, then 10 ms
-    assert choose_delay(run, None, 20, 1.0, lambda *line: None, times, pause_s=0.0) == 1
+    assert choose_delay(run, None, 20, 1.0, RecordingLogger(), times, pause_s=0.0) == 1
     assert len(calls) == 2
     times, calls = _times([0.5] * 20, [0.4] * 20, [0.3] * 20)
     with pytest.raises(ConfigError, match=r"planner.horizon = 5: below the calibrated d"):
-        choose_delay(run, None, 20, 1.0, lambda *line: None, times, pause_s=0.0)
+        choose_delay(run, None, 20, 1.0, RecordingLogger(), times, pause_s=0.0)
     assert len(calls) == 3
 
 
@@ -359,10 +357,10 @@ def test_a_fixed_d_or_td3_measures_nothing():
     logs: list = []
     times, calls = _times()
     assert choose_delay(_run(delay_steps=3), None, 20, 1.5,
-                        lambda *line: logs.append(line), times) == 3
+                        RecordingLogger(logs), times) == 3
     assert logs == [("info", "d = 3 (fixed by delay_steps)")]
     assert choose_delay(_run(algorithm="td3", delay_steps=1), None, 20, 1.5,
-                        lambda *line: logs.append(line), times) == 1
+                        RecordingLogger(logs), times) == 1
     assert calls == [] and len(logs) == 1
 
 

@@ -14,7 +14,6 @@ from dataclasses import dataclass
 from pathlib import Path
 from typing import Any, Callable
 
-from rthcp_core.graph.diagnostics import parse_value
 from rthcp_ros import launcher
 
 REPO = Path(__file__).resolve().parents[2]
@@ -86,12 +85,6 @@ class Graph:
             proc.stop(10.0)
 
 
-def _test_value(text: str) -> Any:
-    """A /diagnostics value as the tests read it: parsed (``parse_value``), except the flags,
-    which they compare with their text, ``"true"``/``"false"``."""
-    return text if text in ("true", "false") else parse_value(text)
-
-
 class Probe(launcher.Probe):
     """A node in this test process: latest /diagnostics per node, commands, joint states,
     and the checkpoint topic (announce one, hear the learner's)."""
@@ -99,7 +92,7 @@ class Probe(launcher.Probe):
     def __init__(self, domain_id: int) -> None:
         self.announcements: list[dict] = []
         super().__init__(domain_id, name="probe",
-                         watch=("diagnostics", "command", "joint_states"), parse=_test_value)
+                         watch=("diagnostics", "command", "joint_states"))
 
     def _create_entities(self) -> None:
         from std_msgs.msg import String

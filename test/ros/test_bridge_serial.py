@@ -104,7 +104,7 @@ def test_bridge_serial_end_to_end(graph, probe):
         # unplugged for 0.6 s: an outage, reported while it lasts and counted once recovered
         ticks_before = probe.diag("bridge", "ticks")
         emulator.disconnect(0.6)
-        assert probe.wait_for(lambda: probe.diag("bridge", "serial_connected") == "false",
+        assert probe.wait_for(lambda: probe.diag("bridge", "serial_connected") is False,
                               5, graph), probe.diagnostics.get("bridge")
         assert probe.wait_for(lambda: probe.diag("bridge", "serial_reconnects") == 1
                               and probe.diag("bridge", "ticks") > ticks_before + 10, 10, graph), \
@@ -112,7 +112,7 @@ def test_bridge_serial_end_to_end(graph, probe):
         diag = probe.diagnostics["bridge"]
         assert diag["serial_outages"] == 1 and diag["serial_outage_s_total"] > 0.3, diag
         assert diag["serial_outage_missed_ticks"] >= 20 and diag["serial_outage_cause"], diag
-        assert diag["serial_connected"] == "true" and diag["serial_parser_errors"] == 0, diag
+        assert diag["serial_connected"] is True and diag["serial_parser_errors"] == 0, diag
         # the counters SerialBackend.diagnostics() has beside those: all on /diagnostics
         assert diag["serial_reconnect_attempts"] >= diag["serial_reconnects"], diag
         assert diag["serial_commands"] > 0 and diag["serial_unexpected_messages"] == 0, diag
@@ -154,7 +154,7 @@ def test_bridge_serial_fatal_device_error_ends_the_node(graph, probe):
             "serial.reconnect_backoff_max_s:=0.2", "realtime_priority:=0",
             "diagnostics_period_s:=0.25")
         assert graph.wait_log("bridge", "bridge ready", 60), bridge.log()[-3000:]
-        assert probe.wait_for(lambda: probe.diag("bridge", "serial_connected") == "true", 30,
+        assert probe.wait_for(lambda: probe.diag("bridge", "serial_connected") is True, 30,
                               graph), (probe.diagnostics.get("bridge"), bridge.log()[-2000:])
         hello = emulator.hello
         emulator.hello = proto.Hello(proto.PROTOCOL_VERSION + 1, hello.firmware_name,

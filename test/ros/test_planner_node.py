@@ -36,12 +36,22 @@ def test_a_plan_is_stamped_with_its_state_and_has_one_rotor_effort_per_point():
         (0, 40_000_000), (0, 60_000_000), (1, 0)]
 
 
-def test_the_worker_logs_every_severity_through_the_node_logger():
-    """rclpy refuses a second severity from one call site (ValueError): a single generic
-    call would raise at the worker's first warning after an info line."""
+def test_the_worker_logs_through_an_rclpy_logger_at_each_severity():
+    """rclpy refuses a second severity from one call site (ValueError): the worker's logic
+    calls the logger's own method per severity, so the node's logger takes every line."""
     from rclpy.logging import get_logger
 
+    from rthcp_core.config import RunConfig
+    from rthcp_core.graph.planner_worker import choose_delay
+    from rthcp_core.graph.threads import start_thread
+
     logger = get_logger("planner_node_test")             # one logger, as Node.get_logger()
-    node = SimpleNamespace(get_logger=lambda: logger)
-    for level in ("info", "warning", "error", "fatal", "info"):
-        PlannerNode._log(node, level, f"a {level} line")
+    exits: list = []
+
+    def dies():
+        raise ValueError("bad state")
+
+    for _ in range(2):
+        assert choose_delay(RunConfig(delay_steps=2), None, 20, 1.5, logger) == 2   # info
+        start_thread(dies, "planner-worker", logger, exits.append).join(10.0)       # fatal
+    assert exits == ["planner-worker thread failed: ValueError: bad state"] * 2
