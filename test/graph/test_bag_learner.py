@@ -13,7 +13,6 @@ import time
 from pathlib import Path
 from types import SimpleNamespace
 
-import numpy as np
 import pytest
 
 from rthcp_core.agent.schedule import Learner
@@ -21,17 +20,14 @@ from rthcp_core.config import ConfigError, RunConfig
 from rthcp_core.graph.bag_learner import EPISODE_FIELDS, REFUSED_LOG_PERIOD_S, BagLearner
 from rthcp_core.graph.node_params import LearnerParams
 from rthcp_core.graph.transitions import EpisodeData
-from rthcp_core.messages import EpisodeEvent, joint_state_fields
 from rthcp_core.storage.bag_reader import read_split_safely
 from rthcp_core.storage.bag_writer import BagWriter
-from rthcp_core.storage.cdr import EPISODE_TOPIC, EPISODE_TYPE, JOINT_STATE_TYPE, \
-    encode_episode_event, encode_joint_state
+from rthcp_core.storage.cdr import EPISODE_TOPIC, EPISODE_TYPE, JOINT_STATE_TYPE
 from rthcp_core.storage.checkpoint import checkpoint_path, list_checkpoints, load_checkpoint, \
     save_checkpoint
-from rthcp_core.system.twin import make_env
 from rthcp_core.topics import JOINT_STATES
+from support.twin_bags import DT_NS, write_twin_bag
 
-DT_NS = 20_000_000
 TICKS = 40                         # per episode: 39 transitions
 T0_NS = 1_700_000_000 * 10**9
 PERIOD_S = 10.0                    # announce_period_s
@@ -103,33 +99,8 @@ def make_learner(tmp_path: Path, clock: Clock | None = None,
 
 def write_bag(directory: Path, episodes: range, seed: int, t0_ns: int = T0_NS,
               chunk_duration_s: float = 1.0) -> int:
-    """A bag like the recorder's: one split per episode, twin states under random volts;
-    returns the transitions in it."""
-    env = make_env(RunConfig())
-    rng = np.random.default_rng(seed)
-    topics = {JOINT_STATES: JOINT_STATE_TYPE, EPISODE_TOPIC: EPISODE_TYPE}
-    with BagWriter(directory, topics, split_on_episode=True,
-                   chunk_duration_s=chunk_duration_s) as bag:
-        tick = 0
-        for episode in episodes:
-            bag.new_split()
-            obs, _ = env.reset(seed=seed + episode)
-            volts = 0.0
-            for k in range(TICKS):
-                stamp = t0_ns + tick * DT_NS
-                if k == 0:
-                    bag.write(EPISODE_TOPIC, encode_episode_event(
-                        EpisodeEvent("start", episode, tick, stamp)), stamp)
-                names, pos, vel, eff = joint_state_fields(obs, volts)
-                bag.write(JOINT_STATES, encode_joint_state(stamp, names, pos, vel, eff), stamp)
-                if k == TICKS - 1:
-                    bag.write(EPISODE_TOPIC, encode_episode_event(
-                        EpisodeEvent("end", episode, tick, stamp)), stamp + 1)
-                action = float(rng.uniform(-1, 1))
-                volts = 4.0 * action
-                obs, *_ = env.step(np.array([action]))
-                tick += 1
-    return len(episodes) * (TICKS - 1)
+    """A bag like the recorder's of TICKS-tick twin episodes; the transitions in it."""
+    return write_twin_bag(directory, episodes, seed, t0_ns, TICKS, chunk_duration_s)
 
 
 def slow_learning(learner: BagLearner, clock: Clock, seconds: float) -> None:

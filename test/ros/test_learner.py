@@ -7,18 +7,10 @@ import os
 import time
 from pathlib import Path
 
-import numpy as np
-
-from rthcp_core.config import RunConfig
-from rthcp_core.messages import EpisodeEvent, joint_state_fields
 from rthcp_core.storage.bag_reader import read_split_safely
-from rthcp_core.storage.bag_writer import BagWriter
-from rthcp_core.storage.cdr import EPISODE_TOPIC, EPISODE_TYPE, JOINT_STATE_TYPE, \
-    encode_episode_event, encode_joint_state
 from rthcp_core.storage.checkpoint import list_checkpoints, load_checkpoint
-from rthcp_core.system.twin import make_env
+from support.twin_bags import DT_NS, write_twin_bag
 
-DT_NS = 20_000_000
 TICKS = 120           # per episode
 SMALL = ("td3.hidden_sizes:=[32, 32]", "td3.batch_size:=32", "schedule.learning_starts:=64",
          "schedule.model_fit_first:=64", "schedule.model_fit_every:=200",
@@ -28,35 +20,8 @@ SMALL = ("td3.hidden_sizes:=[32, 32]", "td3.batch_size:=32", "schedule.learning_
 
 
 def write_bag(directory: Path, episodes: range, t0_ns: int, seed: int) -> int:
-    """A bag like the recorder's: one split per episode; returns the transitions in it."""
-    env = make_env(RunConfig())
-    rng = np.random.default_rng(seed)
-    topics = {"/furuta/joint_states": JOINT_STATE_TYPE, EPISODE_TOPIC: EPISODE_TYPE}
-    transitions = 0
-    with BagWriter(directory, topics, split_on_episode=True) as bag:
-        tick = 0
-        for episode in episodes:
-            bag.new_split()
-            obs, _ = env.reset(seed=seed + episode)
-            volts = 0.0
-            for k in range(TICKS):
-                stamp = t0_ns + tick * DT_NS
-                if k == 0:
-                    bag.write(EPISODE_TOPIC, encode_episode_event(
-                        EpisodeEvent("start", episode, tick, stamp)), stamp)
-                names, pos, vel, eff = joint_state_fields(obs, volts)
-                bag.write("/furuta/joint_states",
-                          encode_joint_state(stamp, names, pos, vel, eff), stamp)
-                if k == TICKS - 1:
-                    bag.write(EPISODE_TOPIC, encode_episode_event(
-                        EpisodeEvent("end", episode, tick, stamp)), stamp + 1)
-                action = float(rng.uniform(-1, 1))
-                volts = 4.0 * action
-                obs, *_ = env.step(np.array([action]))
-                tick += 1
-            transitions += TICKS - 1
-    return transitions
-
+    """A bag like the recorder's of TICKS-tick twin episodes; the transitions in it."""
+    return write_twin_bag(directory, episodes, seed, t0_ns, TICKS)
 
 def test_learner_skips_a_damaged_split_recovers_a_crash_left_one_and_resumes(graph, probe,
                                                                               tmp_path):
