@@ -407,6 +407,89 @@ class SerialConfig:
 
 
 @dataclass
+class TDMPCConfig:
+    """RT-TDMPC, the paper's TD-MPC baseline (Hansen, Wang and Su, 2022) with d-step MPC.
+
+    The defaults are TD-MPC's published settings, which the paper keeps ("the original
+    hyper-parameters"), except ``seed_steps``: TD-MPC's 5000 random steps would be a quarter
+    of this project's 20k-step budget, so 1000 (the TD3 ``learning_starts``) is used.
+    ``cpu_preset`` is a smaller variant whose decision fits the control period on a CPU.
+    """
+
+    latent_dim: int = param(50, "size of the latent state z")
+    encoder_hidden: int = param(256, "width of the encoder's one hidden layer")
+    mlp_hidden: int = param(512, "width of the two hidden layers of d, R, Q1, Q2 and pi")
+    horizon: int = param(5, "H: planning horizon, and transitions per training subsequence")
+    batch_size: int = param(512, "subsequences per update")
+    learning_rate: float = param(1e-3, "Adam step size of the model and of pi")
+    grad_clip_norm: float = param(10.0, "gradient-norm clip of the model and of pi, per update")
+    consistency_coef: float = param(2.0, "weight of the latent consistency loss")
+    reward_coef: float = param(0.5, "weight of the reward loss")
+    value_coef: float = param(0.1, "weight of the TD (value) loss")
+    rho: float = param(0.5, "step t of a subsequence is weighted rho^t")
+    gamma: float = param(0.99, "discount per control period")
+    tau: float = param(0.01, "Polyak rate of the target encoder and Q heads")
+    target_update_every: int = param(2, "updates per Polyak step (TD-MPC: every second)")
+    iterations: int = param(6, "MPPI iterations per decision")
+    samples: int = param(512, "Gaussian action sequences per MPPI iteration")
+    policy_share: float = param(0.05, "pi's trajectories, a share of samples, added to them")
+    elites: int = param(64, "best sequences refitting the sampling distribution")
+    temperature: float = param(0.5, "elite weights: softmax of temperature * return")
+    momentum: float = param(0.1, "weight of the previous mean in each MPPI refit")
+    init_std: float = param(2.0, "sampling std of the first iteration; caps the refitted std")
+    std_start: float = param(0.5, "floor of the refitted std at training step 0")
+    std_end: float = param(0.05, "that floor once annealed (linearly; evaluation uses it)")
+    std_decay_steps: int = param(25000, "training steps over which the floor anneals")
+    policy_std: float = param(0.05, "std of the clipped noise on pi's actions (plans, targets)")
+    policy_noise_clip: float = param(0.3, "that noise is clipped to +-this")
+    seed_steps: int = param(1000, "uniform random actions for this many steps, then plans")
+    warm_start: bool = param(True, "start from the previous plan's mean, shifted")
+    replay_capacity: int = param(200000, "transitions kept (200k: a whole paper-length run)")
+
+    def __post_init__(self) -> None:
+        _positive(self, "latent_dim", "encoder_hidden", "mlp_hidden", "horizon", "batch_size",
+                  "learning_rate", "grad_clip_norm", "rho", "tau", "target_update_every",
+                  "iterations", "samples", "elites", "temperature", "init_std", "std_start",
+                  "std_end", "std_decay_steps", "replay_capacity")
+        _non_negative(self, "consistency_coef", "reward_coef", "value_coef", "momentum",
+                      "policy_share", "policy_std", "policy_noise_clip", "seed_steps")
+        _require(isinstance(self.warm_start, bool), "TDMPCConfig.warm_start", self.warm_start,
+                 "must be true or false")
+        _require(self.rho <= 1.0, "TDMPCConfig.rho", self.rho, "must lie in (0, 1]")
+        _require(0.0 <= self.gamma <= 1.0, "TDMPCConfig.gamma", self.gamma, "must lie in [0, 1]")
+        _require(self.tau <= 1.0, "TDMPCConfig.tau", self.tau, "must be <= 1")
+        _require(self.momentum < 1.0, "TDMPCConfig.momentum", self.momentum,
+                 "must be < 1 (1 would never move the mean)")
+        _require(self.policy_share <= 1.0, "TDMPCConfig.policy_share", self.policy_share,
+                 "must lie in [0, 1]")
+        candidates = self.samples + self.policy_samples
+        _require(self.elites <= candidates, "TDMPCConfig.elites", self.elites,
+                 f"must be <= samples + pi's trajectories ({candidates})")
+        _require(self.std_end <= self.std_start, "TDMPCConfig.std_end", self.std_end,
+                 f"must be <= std_start ({self.std_start})")
+        _require(self.std_start <= self.init_std, "TDMPCConfig.std_start", self.std_start,
+                 f"must be <= init_std ({self.init_std}), the cap of the refitted std")
+
+    @property
+    def policy_samples(self) -> int:
+        """pi's trajectories per decision, int(policy_share * samples) as in TD-MPC."""
+        return int(self.policy_share * self.samples)
+
+    @classmethod
+    def cpu_preset(cls) -> "TDMPCConfig":
+        """Narrower networks, fewer samples and iterations, so that a decision takes about
+        one control period on one CPU core.
+
+        Measured (eager torch, d = 2, median of 60 decisions, beside other work on the
+        machine) on an AMD EPYC Zen 3, 1 thread: 18 to 25 ms per decision (17 ms at best),
+        for 0.11 G multiply-adds of the networks (``tdmpc.decision_floor_flops``); one
+        update of 512 subsequences takes about 120 ms there. The published settings cost
+        12 G multiply-adds, 0.7 to 0.8 s a decision. The paper's RT-TDMPC took 47 ms.
+        """
+        return cls(mlp_hidden=96, samples=128, elites=32, iterations=4)
+
+
+@dataclass
 class RunConfig:
     """One training run: algorithm, delay handling and every section above."""
 
