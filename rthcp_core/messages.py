@@ -22,7 +22,6 @@ import numpy as np
 from rthcp_core.config import SafetyConfig
 from rthcp_core.validation import InvalidInput
 
-
 JOINT_NAMES = ("rotor", "pendulum")
 NS_PER_S = 1_000_000_000
 

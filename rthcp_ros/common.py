@@ -23,17 +23,17 @@ import rclpy
 from diagnostic_msgs.msg import DiagnosticArray, DiagnosticStatus, KeyValue
 from rcl_interfaces.msg import ParameterDescriptor
 from rclpy.duration import Duration
-from rclpy.executors import ExternalShutdownException, MultiThreadedExecutor, \
-    SingleThreadedExecutor
+from rclpy.executors import ExternalShutdownException, MultiThreadedExecutor, SingleThreadedExecutor
 from rclpy.node import Node
-from rclpy.signals import SignalHandlerOptions
 from rclpy.qos import DurabilityPolicy, HistoryPolicy, QoSProfile, ReliabilityPolicy
+from rclpy.signals import SignalHandlerOptions
 
 from rthcp_core.config import ConfigError, RunConfig, from_dict, load_config
 from rthcp_core.graph.diagnostics import diagnostic_values
-from rthcp_core.messages import EpisodeEvent, joint_state_sample, stamp_to_ns
+from rthcp_core.graph.node_params import (NodeParameter, merge, parameter_table, require_known,
+                                          unflatten)
 from rthcp_core.graph.threads import start_thread
-from rthcp_core.graph.node_params import NodeParameter, merge, parameter_table, require_known, unflatten
+from rthcp_core.messages import EpisodeEvent, joint_state_sample, stamp_to_ns
 from rthcp_core.topics import CHECKPOINT, COMMAND, DIAGNOSTICS, EPISODE, JOINT_STATES, PLAN
 from rthcp_core.validation import InvalidInput
 

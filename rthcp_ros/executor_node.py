@@ -24,8 +24,8 @@ from trajectory_msgs.msg import JointTrajectory
 from rthcp_core.config import ConfigError
 from rthcp_core.graph.diagnostics import Rolling
 from rthcp_core.graph.executor_logic import ExecutorLogic
-from rthcp_core.messages import stamp_to_ns
 from rthcp_core.graph.node_params import ExecutorParams
+from rthcp_core.messages import stamp_to_ns
 from rthcp_core.validation import InvalidInput
 from rthcp_ros import common
 

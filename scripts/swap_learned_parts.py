@@ -20,11 +20,11 @@ from pathlib import Path
 import numpy as np
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
+from rthcp_core.agent.schedule import Learner  # noqa: E402
 from rthcp_core.config import RunConfig  # noqa: E402
 from rthcp_core.headless.metrics import episode_metrics  # noqa: E402
-from rthcp_core.agent.schedule import Learner  # noqa: E402
-from rthcp_core.headless.trainer import (EVALUATION_SEED, build_agent, evaluate_episodes,  # noqa: E402
-                                load_policy)
+from rthcp_core.headless.trainer import (EVALUATION_SEED, build_agent,  # noqa: E402
+                                         evaluate_episodes, load_policy)
 
 
 def _pairing(config: RunConfig, model_from: Learner, nets_from: Learner, episodes: int) -> dict:

@@ -8,8 +8,8 @@ import numpy as np
 import pytest
 
 from rthcp_core.messages import (EpisodeEvent, check_plan, checkpoint_announcement_path,
-                                 joint_state_fields, joint_state_sample, ns_to_stamp,
-                                 plan_points, stamp_to_ns)
+                                 joint_state_fields, joint_state_sample, ns_to_stamp, plan_points,
+                                 stamp_to_ns)
 from rthcp_core.validation import InvalidInput
 
 DT = 0.02

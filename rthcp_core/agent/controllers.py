@@ -13,9 +13,9 @@ from typing import Callable
 
 import numpy as np
 
-from rthcp_core.config import RunConfig
 from rthcp_core.agent.planner import HybridPlanner
 from rthcp_core.agent.td3 import TD3Agent
+from rthcp_core.config import RunConfig
 from rthcp_core.validation import require_finite
 
 #: the exploration draws and the planner's sampling are seeded apart from the networks

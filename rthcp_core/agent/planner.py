@@ -48,8 +48,8 @@ from typing import Any, Callable, Protocol
 import numpy as np
 import torch
 
-from rthcp_core.system import task as task_fn
 from rthcp_core.config import PlannerConfig, TaskConfig
+from rthcp_core.system import task as task_fn
 from rthcp_core.validation import InvalidInput, require_finite
 
 log = logging.getLogger(__name__)

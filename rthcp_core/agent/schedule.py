@@ -19,12 +19,12 @@ from typing import Any, Callable
 import numpy as np
 import torch
 
-from rthcp_core.system import task as task_fn
-from rthcp_core.storage.checkpoint import require_finite_tensors
-from rthcp_core.config import ConfigError, RunConfig, to_dict
 from rthcp_core.agent.model import FitDiverged, fit_model, make_model
 from rthcp_core.agent.replay import ReplayBuffer
 from rthcp_core.agent.td3 import TD3Agent
+from rthcp_core.config import ConfigError, RunConfig, to_dict
+from rthcp_core.storage.checkpoint import require_finite_tensors
+from rthcp_core.system import task as task_fn
 from rthcp_core.validation import InvalidInput
 
 log = logging.getLogger(__name__)

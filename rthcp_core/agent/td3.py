@@ -22,8 +22,8 @@ import torch
 import torch.nn.functional as F
 from torch import nn
 
-from rthcp_core.system import task
 from rthcp_core.config import TD3Config
+from rthcp_core.system import task
 from rthcp_core.validation import InvalidInput, require_finite
 
 _BATCH_KEYS = ("state", "action", "reward", "next_state", "not_done")

@@ -42,8 +42,8 @@ from rthcp_core.graph.transitions import EpisodeData, TransitionBuilder
 from rthcp_core.messages import joint_state_sample
 from rthcp_core.storage.bag_reader import BagScanner, read_split_safely
 from rthcp_core.storage.cdr import decode_episode_event, decode_joint_state
-from rthcp_core.storage.checkpoint import checkpoint_path, list_checkpoints, \
-    load_latest_checkpoint, save_checkpoint
+from rthcp_core.storage.checkpoint import (checkpoint_path, list_checkpoints,
+                                           load_latest_checkpoint, save_checkpoint)
 from rthcp_core.topics import EPISODE, JOINT_STATES
 from rthcp_core.validation import InvalidInput
 

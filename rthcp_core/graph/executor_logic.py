@@ -6,8 +6,8 @@ from collections import deque
 from typing import Any, Sequence
 
 from rthcp_core.graph.action_buffer import ActionBuffer, SubmitResult
-from rthcp_core.messages import check_plan
 from rthcp_core.graph.ticks import EpisodeStarts, StampTicks
+from rthcp_core.messages import check_plan
 from rthcp_core.validation import InvalidInput
 
 

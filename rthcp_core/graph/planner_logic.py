@@ -184,11 +184,11 @@ def networks_from_payload(payload: Mapping[str, Any], expected: Any = None
     learner: every plan would be a random +-V_max sample) and malformed parts raise
     InvalidInput naming them.
     """
-    from rthcp_core.storage.checkpoint import require_finite_tensors
-    from rthcp_core.config import RunConfig, from_dict
     from rthcp_core.agent.model import make_model
     from rthcp_core.agent.schedule import require_same_networks
     from rthcp_core.agent.td3 import TD3Agent
+    from rthcp_core.config import RunConfig, from_dict
+    from rthcp_core.storage.checkpoint import require_finite_tensors
 
     for key in ("config", "model", "agent", "meta"):
         if key not in payload:

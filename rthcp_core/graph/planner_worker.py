@@ -78,8 +78,8 @@ def choose_delay(run: RunConfig, controller: Any, plans: int, margin: float, log
     if run.delay_steps > 0:             # RunConfig refuses d > planner.horizon
         logger.info(f"d = {run.delay_steps} (fixed by delay_steps)")
         return run.delay_steps
-    from rthcp_core.headless.calibrate import calibrated_delay, decision_times, format_table, \
-        table_row
+    from rthcp_core.headless.calibrate import (calibrated_delay, decision_times, format_table,
+                                               table_row)
     times = decision_times if times is None else times
     cfg, period_s = run.planner, run.task.period_s
 

@@ -7,9 +7,9 @@ from typing import Any
 
 import numpy as np
 
-from rthcp_core.system import task as task_fn
 from rthcp_core.config import TaskConfig
 from rthcp_core.messages import NS_PER_S, JointSample
+from rthcp_core.system import task as task_fn
 
 
 @dataclass(frozen=True)

@@ -24,9 +24,9 @@ from typing import Any, Callable, Protocol, Sequence
 import numpy as np
 import torch
 
-from rthcp_core.config import (ConfigError, FurutaParams, ModelConfig, PlannerConfig,
-                               TaskConfig, TD3Config)
 from rthcp_core.agent.planner import HybridPlanner
+from rthcp_core.config import (ConfigError, FurutaParams, ModelConfig, PlannerConfig, TaskConfig,
+                               TD3Config)
 from rthcp_core.validation import InvalidInput
 
 #: tolerance on T_i / dt so a T_i that is an exact multiple of dt is not floored one short

@@ -14,9 +14,9 @@ import os
 import sys
 from pathlib import Path
 
-from rthcp_core.storage.checkpoint import CheckpointError
 from rthcp_core.config import ConfigError, RunConfig, load_config
 from rthcp_core.headless.metrics import report_json
+from rthcp_core.storage.checkpoint import CheckpointError
 from rthcp_core.validation import InvalidInput
 
 

@@ -20,9 +20,9 @@ from typing import Any
 
 import yaml
 
+from rthcp_core.agent.schedule import flat_config
 from rthcp_core.headless import trainer
 from rthcp_core.storage.checkpoint import list_checkpoints
-from rthcp_core.agent.schedule import flat_config
 from rthcp_core.validation import InvalidInput
 
 #: config fields that do not make runs different experiments: the seed is what a group

@@ -29,12 +29,12 @@ from typing import Any, Callable
 import numpy as np
 import torch
 
-from rthcp_core.config import RunConfig, from_dict, to_dict
 from rthcp_core.agent.controllers import (EXPLORATION_SEED_OFFSET, PLANNER_SEED_OFFSET,
-                                    make_controller)
+                                          make_controller)
 from rthcp_core.agent.model import make_model
-from rthcp_core.headless.runner import EpisodeResult, make_runner
 from rthcp_core.agent.td3 import TD3Agent
+from rthcp_core.config import RunConfig, from_dict, to_dict
+from rthcp_core.headless.runner import EpisodeResult, make_runner
 from rthcp_core.system.twin import make_env
 
 #: the agent's networks an evaluation plans with (the targets and optimisers stay behind)

@@ -7,12 +7,12 @@ their learning curves compare under identical conditions.
 from __future__ import annotations
 
 import csv
+import dataclasses
 import logging
 import math
 import os
 import shutil
 import time
-import dataclasses
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Callable
@@ -21,17 +21,17 @@ import numpy as np
 import torch
 import yaml
 
-from rthcp_core.headless.calibrate import calibrated_delay, decision_times
-from rthcp_core.storage.checkpoint import latest_checkpoint, load_checkpoint, save_checkpoint
-from rthcp_core.config import ConfigError, RunConfig, from_dict, to_dict
 from rthcp_core.agent.controllers import make_controller
-from rthcp_core.headless.evaluation import (BackgroundEvaluations, EvaluationJob, evaluate_beside,
-                                   make_evaluations, play_episodes, snapshot_weights)
-from rthcp_core.headless.metrics import episode_metrics, report_json, summarise
 from rthcp_core.agent.planner import HybridPlanner
+from rthcp_core.agent.schedule import Learner, config_differences
+from rthcp_core.config import ConfigError, RunConfig, from_dict, to_dict
+from rthcp_core.headless.calibrate import calibrated_delay, decision_times
+from rthcp_core.headless.evaluation import (BackgroundEvaluations, EvaluationJob, evaluate_beside,
+                                            make_evaluations, play_episodes, snapshot_weights)
+from rthcp_core.headless.metrics import episode_metrics, report_json, summarise
 from rthcp_core.headless.plots import learning_curve, trajectory
 from rthcp_core.headless.runner import make_runner
-from rthcp_core.agent.schedule import Learner, config_differences
+from rthcp_core.storage.checkpoint import latest_checkpoint, load_checkpoint, save_checkpoint
 from rthcp_core.system.task import episode_seed
 from rthcp_core.system.twin import make_env
 from rthcp_core.validation import InvalidInput

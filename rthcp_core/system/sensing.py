@@ -91,7 +91,7 @@ class MidpointVelocityEstimator:
     """
 
     def __init__(self, params, period_s: float):
-        from rthcp_core.system import physics   # it imports torch: only for those who use it
+        from rthcp_core.system import physics  # it imports torch: only for those who use it
 
         if period_s <= 0:
             raise ValueError(f"period_s = {period_s!r}: must be > 0")

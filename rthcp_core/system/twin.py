@@ -28,8 +28,8 @@ import math
 import gymnasium
 import numpy as np
 
-from rthcp_core.system import task as task_fn
 from rthcp_core.config import FurutaParams, RunConfig, TaskConfig, TwinConfig
+from rthcp_core.system import task as task_fn
 from rthcp_core.system.physics import accelerations, coefficients, motor_torque, rk4_step
 from rthcp_core.system.sensing import Encoder, rate_estimator
 from rthcp_core.validation import InvalidInput, require_finite

@@ -3,13 +3,13 @@ import numpy as np
 import pytest
 import torch
 
-from rthcp_core.config import FurutaParams, ModelConfig, PlannerConfig, RunConfig, TaskConfig, \
-    TD3Config
 from rthcp_core.agent.controllers import (EXPLORATION_SEED_OFFSET, PLANNER_SEED_OFFSET,
-                                    RTHCPController, TD3Controller, make_controller)
+                                          RTHCPController, TD3Controller, make_controller)
 from rthcp_core.agent.model import make_model
 from rthcp_core.agent.planner import HybridPlanner
 from rthcp_core.agent.td3 import TD3Agent
+from rthcp_core.config import (FurutaParams, ModelConfig, PlannerConfig, RunConfig, TaskConfig,
+                               TD3Config)
 from rthcp_core.validation import InvalidInput
 
 PLANNER = PlannerConfig(population=16, policy_samples=4, iterations=2, horizon=4, elites=4,

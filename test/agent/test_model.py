@@ -3,9 +3,10 @@ import numpy as np
 import pytest
 import torch
 
-from rthcp_core.config import FurutaParams, ModelConfig, TaskConfig, TwinConfig
 from rthcp_core.agent.model import (HybridModel, MLPModel, episode_windows, fit_model,
-                              fit_normalisers, make_model, multistep_error, predict_trajectory)
+                                    fit_normalisers, make_model, multistep_error,
+                                    predict_trajectory)
+from rthcp_core.config import FurutaParams, ModelConfig, TaskConfig, TwinConfig
 from rthcp_core.system.physics import prior_step
 from rthcp_core.system.twin import FurutaTwinEnv
 from rthcp_core.validation import InvalidInput

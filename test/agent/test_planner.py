@@ -17,12 +17,11 @@ import numpy as np
 import pytest
 import torch
 
-from rthcp_core.system import task as task_fn
-from rthcp_core.config import FurutaParams, ModelConfig, PlannerConfig, TaskConfig, TD3Config
 from rthcp_core.agent.model import make_model
-from rthcp_core.agent.planner import (HybridPlanner, PlanResult, _Nets, _score, plan,
-                                shifted_mean)
+from rthcp_core.agent.planner import HybridPlanner, PlanResult, _Nets, _score, plan, shifted_mean
 from rthcp_core.agent.td3 import TD3Agent
+from rthcp_core.config import FurutaParams, ModelConfig, PlannerConfig, TaskConfig, TD3Config
+from rthcp_core.system import task as task_fn
 from rthcp_core.validation import InvalidInput
 
 GAIN = 1.5                   # |GAIN (a - target)| < pi on [-1, 1]: one optimum, no alias

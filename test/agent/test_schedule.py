@@ -5,9 +5,9 @@ import numpy as np
 import pytest
 import torch
 
-from rthcp_core.storage.checkpoint import load_checkpoint, save_checkpoint
-from rthcp_core.config import ModelConfig, RunConfig, ScheduleConfig, TD3Config
 from rthcp_core.agent.schedule import Learner
+from rthcp_core.config import ModelConfig, RunConfig, ScheduleConfig, TD3Config
+from rthcp_core.storage.checkpoint import load_checkpoint, save_checkpoint
 from rthcp_core.system.twin import FurutaTwinEnv
 
 

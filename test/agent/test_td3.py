@@ -6,9 +6,9 @@ import numpy as np
 import pytest
 import torch
 
-from rthcp_core.system import task
-from rthcp_core.config import ConfigError, TD3Config
 from rthcp_core.agent.td3 import Actor, Critic, TD3Agent
+from rthcp_core.config import ConfigError, TD3Config
+from rthcp_core.system import task
 from rthcp_core.validation import InvalidInput
 
 SMALL = TD3Config(hidden_sizes=[64, 64])

@@ -9,8 +9,8 @@ import time
 import numpy as np
 import torch
 
-from rthcp_core.config import FurutaParams, ModelConfig, TaskConfig, TwinConfig
 from rthcp_core.agent.model import episode_windows, fit_model, make_model, multistep_error
+from rthcp_core.config import FurutaParams, ModelConfig, TaskConfig, TwinConfig
 from rthcp_core.system.physics import mechanical_energy
 from rthcp_core.system.twin import FurutaTwinEnv
 

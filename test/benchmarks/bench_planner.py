@@ -15,11 +15,11 @@ import os
 import numpy as np
 import torch
 
-from rthcp_core.headless.calibrate import bench_plan, format_table, measure_inference_time
-from rthcp_core.config import FurutaParams, ModelConfig, PlannerConfig, TaskConfig, TD3Config
 from rthcp_core.agent.model import make_model
 from rthcp_core.agent.planner import HybridPlanner
 from rthcp_core.agent.td3 import TD3Agent
+from rthcp_core.config import FurutaParams, ModelConfig, PlannerConfig, TaskConfig, TD3Config
+from rthcp_core.headless.calibrate import bench_plan, format_table, measure_inference_time
 
 PAPER = PlannerConfig()                 # P=500, 50 from pi, I=3, H^p=5, fp32, 1 thread
 COMPILE = os.environ.get("RTHCP_BENCH_COMPILE", "1") != "0"

@@ -4,9 +4,9 @@ import time
 import numpy as np
 import torch
 
-from rthcp_core.config import TD3Config
 from rthcp_core.agent.replay import ReplayBuffer
 from rthcp_core.agent.td3 import TD3Agent
+from rthcp_core.config import TD3Config
 
 
 def _filled_buffer(n: int, rng: np.random.Generator) -> ReplayBuffer:

@@ -23,9 +23,10 @@ from rthcp_core.graph.transitions import EpisodeData
 from rthcp_core.storage.bag_reader import read_split_safely
 from rthcp_core.storage.bag_writer import BagWriter
 from rthcp_core.storage.cdr import EPISODE_TOPIC, EPISODE_TYPE, JOINT_STATE_TYPE
-from rthcp_core.storage.checkpoint import checkpoint_path, list_checkpoints, load_checkpoint, \
-    save_checkpoint
+from rthcp_core.storage.checkpoint import (checkpoint_path, list_checkpoints, load_checkpoint,
+                                           save_checkpoint)
 from rthcp_core.topics import JOINT_STATES
+
 from support.twin_bags import DT_NS, write_twin_bag
 
 TICKS = 40                         # per episode: 39 transitions

@@ -8,12 +8,12 @@ import math
 import numpy as np
 import pytest
 
-from rthcp_core.system import task as task_fn
-from rthcp_core.hardware.backend import Sample, SimBackend
+from rthcp_core.config import ConfigError, RunConfig, SafetyConfig, SerialConfig, TaskConfig
 from rthcp_core.graph.bridge_logic import (EPISODE_ENDED, BridgeLogic, check_rotor_limits,
                                            make_backend)
-from rthcp_core.config import ConfigError, RunConfig, SafetyConfig, SerialConfig, TaskConfig
 from rthcp_core.graph.safety import COMMAND_TIMEOUT, OVER_VOLTAGE, ROTOR_LIMIT, VELOCITY_LIMIT
+from rthcp_core.hardware.backend import Sample, SimBackend
+from rthcp_core.system import task as task_fn
 
 REST = (0.0, 0.0, 0.0, 0.0)
 

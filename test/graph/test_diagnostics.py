@@ -7,8 +7,8 @@ import random
 import numpy as np
 import pytest
 
-from rthcp_core.graph.diagnostics import TickJitter, diagnostic_values, format_value, \
-    parse_status, parse_value, status_node
+from rthcp_core.graph.diagnostics import (TickJitter, diagnostic_values, format_value, parse_status,
+                                          parse_value, status_node)
 
 DT = 0.02
 

@@ -5,8 +5,8 @@ from __future__ import annotations
 import pytest
 
 from rthcp_core.graph.executor_logic import ExecutorLogic
-from rthcp_core.messages import EpisodeEvent, plan_points
 from rthcp_core.graph.planner_logic import PlannerLogic
+from rthcp_core.messages import EpisodeEvent, plan_points
 from rthcp_core.validation import InvalidInput
 
 DT = 0.02

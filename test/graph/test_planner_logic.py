@@ -5,8 +5,8 @@ import pytest
 import torch
 
 from rthcp_core.config import ConfigError, RunConfig, from_dict
-from rthcp_core.messages import EpisodeEvent
 from rthcp_core.graph.planner_logic import DecisionSchedule, PlannerLogic, networks_from_payload
+from rthcp_core.messages import EpisodeEvent
 from rthcp_core.validation import InvalidInput
 
 DT = 0.02

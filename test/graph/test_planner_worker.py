@@ -15,6 +15,7 @@ from rthcp_core.graph.node_params import PlannerParams
 from rthcp_core.graph.planner_worker import PlannerWorker, choose_delay, start_networks
 from rthcp_core.messages import EpisodeEvent
 from rthcp_core.storage.checkpoint import checkpoint_path, save_checkpoint
+
 from recording_logger import RecordingLogger
 
 DT = 0.02

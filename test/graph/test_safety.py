@@ -6,7 +6,7 @@ import pytest
 
 from rthcp_core.config import ConfigError, SafetyConfig
 from rthcp_core.graph.safety import (COMMAND_TIMEOUT, NON_FINITE, OVER_VOLTAGE, ROTOR_LIMIT,
-                               VELOCITY_LIMIT, HomingRoutine, SafetyLayer)
+                                     VELOCITY_LIMIT, HomingRoutine, SafetyLayer)
 from rthcp_core.system.twin import FurutaTwinEnv
 from rthcp_core.validation import InvalidInput
 

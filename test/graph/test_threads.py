@@ -2,6 +2,7 @@
 from __future__ import annotations
 
 from rthcp_core.graph.threads import start_thread
+
 from recording_logger import RecordingLogger
 
 WAIT_S = 10.0

@@ -1,8 +1,8 @@
 """rthcp_core.graph.ticks: state stamps -> node ticks."""
 from __future__ import annotations
 
-from rthcp_core.messages import EpisodeEvent
 from rthcp_core.graph.ticks import EpisodeStarts, StampTicks
+from rthcp_core.messages import EpisodeEvent
 
 DT = 0.02
 DT_NS = 20_000_000

@@ -4,10 +4,10 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-from rthcp_core.system import task as task_fn
 from rthcp_core.config import TaskConfig
-from rthcp_core.messages import EpisodeEvent, JointSample
 from rthcp_core.graph.transitions import TransitionBuilder
+from rthcp_core.messages import EpisodeEvent, JointSample
+from rthcp_core.system import task as task_fn
 
 DT_NS = 20_000_000
 T0 = 1_700_000_000_000_000_000

@@ -15,13 +15,14 @@ import time
 import numpy as np
 import pytest
 
-from rthcp_core.hardware.backend import DeviceError, ProtocolVersionError
-from rthcp_core.hardware.serial_backend import SerialBackend
-from rthcp_core.graph.bridge_logic import BridgeLogic
 from rthcp_core.config import SafetyConfig, SerialConfig, TaskConfig
+from rthcp_core.graph.bridge_logic import BridgeLogic
+from rthcp_core.graph.safety import OVER_VOLTAGE, ROTOR_LIMIT, VELOCITY_LIMIT
+from rthcp_core.hardware.backend import DeviceError, ProtocolVersionError
 from rthcp_core.hardware.emulator import FaultInjection, FirmwareEmulator, main
 from rthcp_core.hardware.protocol import StatusFlag
-from rthcp_core.graph.safety import OVER_VOLTAGE, ROTOR_LIMIT, VELOCITY_LIMIT
+from rthcp_core.hardware.serial_backend import SerialBackend
+
 from serial_helpers import stream
 
 # Real 50 Hz clocks over a pty: on a CPU-starved machine (two loaded cores) a deadline can
@@ -478,6 +479,7 @@ def test_cli_prints_the_pty_path_and_refuses_without_pty(capsys):
 
 def test_a_host_descheduled_during_a_write_does_not_make_it_an_outage(emulator, monkeypatch):
     import serial.serialutil
+
     # pyserial's write() looks at the clock right after os.write: as if 50 ms had passed
     monkeypatch.setattr(serial.serialutil.Timeout, "expired", lambda self: True)
     with backend_for(emulator) as backend:

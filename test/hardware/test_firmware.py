@@ -16,13 +16,14 @@ import pytest
 from hypothesis import given, settings
 from hypothesis import strategies as st
 
+from rthcp_core.config import SerialConfig
 from rthcp_core.hardware import protocol as proto
 from rthcp_core.hardware.backend import ProtocolVersionError
-from rthcp_core.hardware.serial_backend import SerialBackend
-from rthcp_core.config import SerialConfig
 from rthcp_core.hardware.emulator import HARDWARE_MAX_MV, _config_problem
-from rthcp_core.hardware.protocol import (Command, Config, Fault, FaultCode, Hello, State, StatusFlag,
-                                 StreamParser, encode)
+from rthcp_core.hardware.protocol import (Command, Config, Fault, FaultCode, Hello, State,
+                                          StatusFlag, StreamParser, encode)
+from rthcp_core.hardware.serial_backend import SerialBackend
+
 from serial_helpers import stream
 
 CC = shutil.which("cc")

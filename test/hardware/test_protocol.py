@@ -4,8 +4,8 @@ from hypothesis import given, settings
 from hypothesis import strategies as st
 
 from rthcp_core.hardware import protocol as proto
-from rthcp_core.hardware.protocol import (Command, Config, Fault, Hello, State, StreamParser, encode,
-                                 volts_to_mv)
+from rthcp_core.hardware.protocol import (Command, Config, Fault, Hello, State, StreamParser,
+                                          encode, volts_to_mv)
 from rthcp_core.validation import InvalidInput
 
 MAX_FRAME = proto.HEADER_SIZE + proto.MAX_PAYLOAD + proto.CRC_SIZE

@@ -7,12 +7,13 @@ import json
 import numpy as np
 import pytest
 
-from rthcp_core.headless.calibrate import (bench_plan, calibrated_delay, decision_times, format_table,
-                                  he_min, measure_inference_time, table_row)
-from rthcp_core.config import ConfigError, FurutaParams, ModelConfig, PlannerConfig, TaskConfig, TD3Config
 from rthcp_core.agent.model import make_model
 from rthcp_core.agent.planner import HybridPlanner
 from rthcp_core.agent.td3 import TD3Agent
+from rthcp_core.config import (ConfigError, FurutaParams, ModelConfig, PlannerConfig, TaskConfig,
+                               TD3Config)
+from rthcp_core.headless.calibrate import (bench_plan, calibrated_delay, decision_times,
+                                           format_table, he_min, measure_inference_time, table_row)
 from rthcp_core.validation import InvalidInput
 
 TINY = PlannerConfig(population=16, policy_samples=4, iterations=2, horizon=3, elites=4,
@@ -172,6 +173,7 @@ class _ScriptedPlanner:
 
 def test_table_row_statistics_on_known_times(monkeypatch) -> None:
     import numpy as np
+
     from rthcp_core.headless import calibrate
     clock = _Clock()
     monkeypatch.setattr(calibrate, "time", clock)
@@ -207,6 +209,7 @@ def test_bench_plan_times_planner_and_floor_apart_with_the_plan_settings(monkeyp
     import dataclasses
 
     import torch
+
     from rthcp_core.headless import calibrate
     clock, floors, threads = _Clock(), [], []
     warmup, n = 3, 8

@@ -8,8 +8,8 @@ import math
 import pytest
 import yaml
 
-from rthcp_core.headless import cli, compare
 from rthcp_core.config import RunConfig, ScheduleConfig, TaskConfig, TD3Config, to_dict
+from rthcp_core.headless import cli, compare
 from rthcp_core.headless.trainer import train
 from rthcp_core.validation import InvalidInput
 

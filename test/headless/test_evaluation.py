@@ -7,15 +7,15 @@ import shutil
 
 import pytest
 import torch
+from test_trainer import TINY_RTHCP
 
-from rthcp_core.storage.checkpoint import latest_checkpoint, load_checkpoint
+from rthcp_core.agent.schedule import Learner
 from rthcp_core.config import RunConfig, ScheduleConfig
 from rthcp_core.headless.evaluation import (BackgroundEvaluations, EvaluationFailed, EvaluationJob,
-                                   Evaluator, InlineEvaluations, evaluate_beside,
-                                   make_evaluations, snapshot_weights, worker_share)
-from rthcp_core.agent.schedule import Learner
+                                            Evaluator, InlineEvaluations, evaluate_beside,
+                                            make_evaluations, snapshot_weights, worker_share)
 from rthcp_core.headless.trainer import train
-from test_trainer import TINY_RTHCP
+from rthcp_core.storage.checkpoint import latest_checkpoint, load_checkpoint
 
 
 def _with(config: RunConfig, **schedule) -> RunConfig:

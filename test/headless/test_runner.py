@@ -4,9 +4,9 @@ import math
 import numpy as np
 import pytest
 
-from rthcp_core.system import task as task_fn
 from rthcp_core.config import TaskConfig, TwinConfig
 from rthcp_core.headless.runner import DelayMDPRunner, empirical_inference_time, make_runner
+from rthcp_core.system import task as task_fn
 from rthcp_core.system.twin import FurutaTwinEnv
 from rthcp_core.validation import InvalidInput
 

@@ -6,10 +6,10 @@ import json
 import numpy as np
 import pytest
 
-from rthcp_core.headless import cli
-from rthcp_core.config import (ConfigError, ModelConfig, PlannerConfig, RunConfig,
-                               ScheduleConfig, TaskConfig, TD3Config)
 from rthcp_core.agent.planner import HybridPlanner
+from rthcp_core.config import (ConfigError, ModelConfig, PlannerConfig, RunConfig, ScheduleConfig,
+                               TaskConfig, TD3Config)
+from rthcp_core.headless import cli
 from rthcp_core.headless.trainer import evaluate, train
 from rthcp_core.system.twin import make_env
 
@@ -258,6 +258,7 @@ def test_a_resumed_run_repeats_the_uninterrupted_run_bit_for_bit(config, tmp_pat
     ends: the same evaluations and the same weights. It did not while the exploration
     draws, the planner's sampling and D_im restarted at the resume."""
     import shutil
+
     from rthcp_core.storage.checkpoint import latest_checkpoint, load_checkpoint
     whole, killed = tmp_path / "whole", tmp_path / "killed"
     train(config, whole, progress=False)
@@ -332,8 +333,8 @@ def test_build_agent_wires_make_controller_and_times_with_decision_times(config,
                                                                          monkeypatch):
     """The trainer's controller and T_i come from the code the planner node uses:
     controllers.make_controller (seeds, branch) and calibrate.decision_times."""
-    from rthcp_core.headless import calibrate, trainer
     from rthcp_core.agent.controllers import make_controller
+    from rthcp_core.headless import calibrate, trainer
     timed = []
     monkeypatch.setattr(trainer, "decision_times", lambda controller, **kwargs:
                         timed.append(kwargs) or calibrate.decision_times(controller, **kwargs))

@@ -11,12 +11,13 @@ from pathlib import Path
 
 import pytest
 
-from harness import REPO, new_domain_id
 from rthcp_core.graph.diagnostics import diagnostic_values
-from rthcp_ros.demo_graph import DOMAIN_RANGE, LiveState, main, node_params, \
-    pick_domain_id, plot_learning_curve, progress_line, read_episode_rows, summarize, \
-    summary_text
+from rthcp_ros.demo_graph import (DOMAIN_RANGE, LiveState, main, node_params, pick_domain_id,
+                                  plot_learning_curve, progress_line, read_episode_rows, summarize,
+                                  summary_text)
 from rthcp_ros.launcher import summary_from_log
+
+from harness import REPO, new_domain_id
 
 
 def _status(node: str, **values):

@@ -12,9 +12,10 @@ from pathlib import Path
 
 import pytest
 
-from harness import new_domain_id
 from rthcp_core.graph.diagnostics import diagnostic_values
 from rthcp_ros import launcher
+
+from harness import new_domain_id
 
 #: a process that ends cleanly on SIGINT, with exit status 3
 CLEAN = """

@@ -9,6 +9,7 @@ from pathlib import Path
 
 from rthcp_core.storage.bag_reader import read_split_safely
 from rthcp_core.storage.checkpoint import list_checkpoints, load_checkpoint
+
 from support.twin_bags import DT_NS, write_twin_bag
 
 TICKS = 120           # per episode

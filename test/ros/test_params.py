@@ -1,7 +1,6 @@
 """Invalid parameters at start-up: the node exits (status 2) naming the parameter and value."""
 from __future__ import annotations
 
-
 import pytest
 
 CASES = [

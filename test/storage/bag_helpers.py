@@ -8,8 +8,8 @@ import numpy as np
 
 from rthcp_core.messages import EpisodeEvent
 from rthcp_core.storage.bag_writer import BagWriter, qos_profile_yaml
-from rthcp_core.storage.cdr import EPISODE_TOPIC, EPISODE_TYPE, encode, encode_episode_event, \
-    encode_joint_state, message, typestore
+from rthcp_core.storage.cdr import (EPISODE_TOPIC, EPISODE_TYPE, encode, encode_episode_event,
+                                    encode_joint_state, message, typestore)
 
 JS = "/furuta/joint_states"
 CMD = "/furuta/command"

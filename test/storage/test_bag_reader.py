@@ -14,9 +14,10 @@ import yaml
 from mcap.reader import make_reader
 
 from rthcp_core.storage import bag_reader
-from rthcp_core.storage.bag_reader import BagError, BagScanner, list_closed_splits, \
-    list_splits, read_messages, read_metadata, read_split_safely
+from rthcp_core.storage.bag_reader import (BagError, BagScanner, list_closed_splits, list_splits,
+                                           read_messages, read_metadata, read_split_safely)
 from rthcp_core.storage.bag_writer import BagWriter
+
 from bag_helpers import JS, REPO, T0_NS, joint_state, topics, write_episode
 
 

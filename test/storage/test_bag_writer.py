@@ -12,12 +12,13 @@ from mcap.reader import make_reader
 from rosbags.interfaces import MessageDefinitionFormat
 from rosbags.rosbag2 import Reader
 
-from rthcp_core.storage.bag_reader import BagError, list_closed_splits, read_messages, \
-    read_split_safely
+from rthcp_core.storage.bag_reader import (BagError, list_closed_splits, read_messages,
+                                           read_split_safely)
 from rthcp_core.storage.bag_writer import INFINITE_DURATION, BagWriter, qos_profile_yaml
-from rthcp_core.storage.cdr import EPISODE_TOPIC, _stamp, decode_joint_state, encode, \
-    message_definition, type_description_hash, typestore
+from rthcp_core.storage.cdr import (EPISODE_TOPIC, _stamp, decode_joint_state, encode,
+                                    message_definition, type_description_hash, typestore)
 from rthcp_core.validation import InvalidInput
+
 from bag_helpers import CMD, JS, PERIOD_NS, REPO, T0_NS, joint_state, topics, write_episode
 
 

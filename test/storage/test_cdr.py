@@ -6,9 +6,11 @@ import numpy as np
 import pytest
 
 from rthcp_core.messages import EpisodeEvent
-from rthcp_core.storage.cdr import JOINT_STATE_TYPE, JointStateFrame, decode, \
-    decode_episode_event, decode_joint_state, encode_episode_event, encode_joint_state, message
+from rthcp_core.storage.cdr import (JOINT_STATE_TYPE, JointStateFrame, decode, decode_episode_event,
+                                    decode_joint_state, encode_episode_event, encode_joint_state,
+                                    message)
 from rthcp_core.validation import InvalidInput
+
 from bag_helpers import PERIOD_NS, T0_NS
 
 

@@ -13,8 +13,8 @@ import torch
 
 from rthcp_core.storage import checkpoint as ckpt
 from rthcp_core.storage.checkpoint import (CheckpointError, checkpoint_path, latest_checkpoint,
-                                   list_checkpoints, load_checkpoint, load_latest_checkpoint,
-                                   save_checkpoint)
+                                           list_checkpoints, load_checkpoint,
+                                           load_latest_checkpoint, save_checkpoint)
 from rthcp_core.validation import InvalidInput
 
 

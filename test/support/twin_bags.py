@@ -9,8 +9,8 @@ import numpy as np
 from rthcp_core.config import RunConfig
 from rthcp_core.messages import EpisodeEvent, joint_state_fields
 from rthcp_core.storage.bag_writer import BagWriter
-from rthcp_core.storage.cdr import EPISODE_TOPIC, EPISODE_TYPE, JOINT_STATE_TYPE, \
-    encode_episode_event, encode_joint_state
+from rthcp_core.storage.cdr import (EPISODE_TOPIC, EPISODE_TYPE, JOINT_STATE_TYPE,
+                                    encode_episode_event, encode_joint_state)
 from rthcp_core.system.twin import make_env
 from rthcp_core.topics import JOINT_STATES
 

@@ -3,8 +3,8 @@ import numpy as np
 import pytest
 import torch
 
-from rthcp_core.system import physics
 from rthcp_core.config import FurutaParams
+from rthcp_core.system import physics
 
 P = FurutaParams()
 

@@ -6,7 +6,8 @@ import numpy as np
 import pytest
 
 from rthcp_core.config import FurutaParams, RunConfig
-from rthcp_core.system.sensing import Encoder, MidpointVelocityEstimator, VelocityFilter, rate_estimator
+from rthcp_core.system.sensing import (Encoder, MidpointVelocityEstimator, VelocityFilter,
+                                       rate_estimator)
 from rthcp_core.system.twin import make_env
 
 

@@ -7,8 +7,8 @@ import numpy as np
 import pytest
 import torch
 
-from rthcp_core.system import task
 from rthcp_core.config import TaskConfig
+from rthcp_core.system import task
 
 UPRIGHT = np.array([0.0, math.pi, 0.0, 0.0])
 

@@ -8,8 +8,8 @@ import pytest
 import torch
 from gymnasium.utils.env_checker import check_env
 
-from rthcp_core.system import physics
 from rthcp_core.config import FurutaParams, RunConfig, TaskConfig, TwinConfig
+from rthcp_core.system import physics
 from rthcp_core.system.twin import FurutaTwinEnv, make_env
 from rthcp_core.validation import InvalidInput
 
