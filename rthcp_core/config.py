@@ -307,6 +307,99 @@ class ScheduleConfig:
 
 
 @dataclass
+class PETSConfig:
+    """RT-PETS, the paper's probabilistic-ensemble baseline: PETS (Chua et al., 2018) planned
+    with the same d-step MPC as RT-HCP (rthcp_core.agent.pets).
+
+    The defaults are PETS's published settings; the paper runs PETS with them and sets only
+    its horizon (H^p = 15). At these sizes one decision is about 7e10 multiply-adds (8 s on
+    one CPU core): ``cpu_preset`` is the variant that decides within two control periods.
+    """
+
+    members: int = param(5, "ensemble members, each fitted on its own bootstrap resample")
+    hidden_units: int = param(200, "width of each hidden layer of every member")
+    hidden_layers: int = param(4, "hidden layers of every member (SiLU)")
+    learning_rate: float = param(1e-3, "Adam step size of the ensemble fit")
+    batch_size: int = param(256, "transitions per member per gradient step")
+    weight_decay: list[float] = param(
+        factory=lambda: [2.5e-5, 5e-5, 7.5e-5, 7.5e-5, 1e-4],
+        help="L2 weight of each layer's weights, input to output (hidden_layers + 1 values, "
+        "or one for all)")
+    logvar_bound_weight: float = param(
+        0.01, "weight of sum(max_logvar) - sum(min_logvar) in the loss (keeps the soft "
+        "log-variance bounds tight)")
+    fit_epochs: int = param(5, "passes over each member's bootstrap resample per refit")
+    max_fit_steps: int = param(5000, "gradient steps per refit, at most")
+    holdout_share: float = param(
+        0.0, "share of the transitions kept out of the fit to report its error (0 = none)")
+    particles: int = param(
+        20, "TS-infinity particles per candidate, each bound to one member for the whole "
+        "horizon (a multiple of members)")
+    horizon: int = param(15, "H^p (the paper's for RT-PETS)")
+    population: int = param(400, "CEM candidate sequences per iteration")
+    iterations: int = param(5, "CEM iterations, at most (see stop_variance)")
+    elite_share: float = param(0.1, "share of the population refitting the sampling mean/var")
+    alpha: float = param(
+        0.1, "CEM smoothing: mean, var = alpha * old + (1 - alpha) * the elites'")
+    init_std: float = param(
+        0.5, "sampling std at the start of each plan (normalised action: a quarter of the "
+        "range, as PETS)")
+    stop_variance: float = param(
+        1e-3, "stop iterating once every sampling variance is below this (0 = never)")
+    warm_start: bool = param(True, "start from the previous plan's mean, shifted")
+    threads: int = param(1, "torch intra-op threads while planning")
+
+    def __post_init__(self) -> None:
+        _positive(self, "members", "hidden_units", "hidden_layers", "learning_rate",
+                  "batch_size", "fit_epochs", "max_fit_steps", "particles", "horizon",
+                  "population", "iterations", "elite_share", "init_std", "threads")
+        _non_negative(self, "logvar_bound_weight", "holdout_share", "alpha", "stop_variance")
+        _require(isinstance(self.warm_start, bool), "PETSConfig.warm_start", self.warm_start,
+                 "must be true or false")
+        _require(self.elite_share <= 1.0, "PETSConfig.elite_share", self.elite_share,
+                 "must lie in (0, 1]")
+        _require(self.alpha < 1.0, "PETSConfig.alpha", self.alpha,
+                 "must lie in [0, 1): at 1 the sampling distribution never moves")
+        _require(self.holdout_share < 1.0, "PETSConfig.holdout_share", self.holdout_share,
+                 "must lie in [0, 1): something must be left to fit on")
+        _require(self.particles % self.members == 0, "PETSConfig.particles", self.particles,
+                 f"must be a multiple of members ({self.members}): TS-infinity binds as many "
+                 "particles to every member")
+        decay = self.weight_decay
+        _require(isinstance(decay, list) and len(decay) in (1, self.hidden_layers + 1)
+                 and all(isinstance(w, numbers.Real) and not isinstance(w, bool)
+                         and math.isfinite(w) and w >= 0 for w in decay),
+                 "PETSConfig.weight_decay", decay,
+                 f"must be a list of finite numbers >= 0, one per layer (hidden_layers + 1 = "
+                 f"{self.hidden_layers + 1}) or one for all")
+
+    @property
+    def elites(self) -> int:
+        """Elite count: elite_share of the population, at least one (PETS: 40 of 400)."""
+        return max(1, round(self.elite_share * self.population))
+
+    def layer_weight_decay(self) -> list[float]:
+        """The L2 weight of each of the hidden_layers + 1 layers."""
+        if len(self.weight_decay) == 1:
+            return [float(self.weight_decay[0])] * (self.hidden_layers + 1)
+        return [float(w) for w in self.weight_decay]
+
+    @classmethod
+    def cpu_preset(cls) -> "PETSConfig":
+        """PETS scaled to decide in real time on one CPU core: hidden layers of 16 (the
+        width of the project's MLP model), 5 particles (one per member), 100 candidates; the
+        ensemble size, depth, horizon, iterations, elite share and smoothing stay published.
+
+        Measured at d = 3 on AMD EPYC Zen 3, 1 thread (torch 2.13, eager, a fitted
+        ensemble): 30 ms median per decision (p90 35 to 45 ms on a shared machine), 38 M
+        multiply-adds. That time is mostly the fixed cost of the ~100 sequential network
+        steps of a decision (5 iterations x 15 steps, the pending actions, scoring the
+        plan), so narrower networks or smaller populations gain little.
+        """
+        return cls(hidden_units=16, particles=5, population=100)
+
+
+@dataclass
 class SafetyConfig:
     """Limits the bridge enforces on every backend (rthcp_core.graph.safety is their one home)."""
 
