@@ -114,3 +114,60 @@ schedule:
   checkpoint_every: 5000
   stop_return: 0.0
   background_eval: true    # evaluations in a second process, beside the training (same rows)
+
+
+# RT-PETS (algorithm: rtpets): PETS's published settings; a 2-core CPU runs the
+# preset in config/rtpets_cpu.yaml instead (a decision here takes seconds)
+pets:
+  members: 5
+  hidden_units: 200
+  hidden_layers: 4
+  learning_rate: 0.001
+  batch_size: 256
+  weight_decay: [2.5e-05, 5.0e-05, 7.5e-05, 7.5e-05, 0.0001]
+  logvar_bound_weight: 0.01
+  fit_epochs: 5
+  max_fit_steps: 5000
+  holdout_share: 0.0
+  particles: 20
+  horizon: 15
+  population: 400
+  iterations: 5
+  elite_share: 0.1
+  alpha: 0.1
+  init_std: 0.5
+  stop_variance: 0.001
+  warm_start: true
+  threads: 1
+
+# RT-TDMPC (algorithm: rttdmpc): TD-MPC's published settings; the CPU preset is
+# config/rttdmpc_cpu.yaml
+tdmpc:
+  latent_dim: 50
+  encoder_hidden: 256
+  mlp_hidden: 512
+  horizon: 5
+  batch_size: 512
+  learning_rate: 0.001
+  grad_clip_norm: 10.0
+  consistency_coef: 2.0
+  reward_coef: 0.5
+  value_coef: 0.1
+  rho: 0.5
+  gamma: 0.99
+  tau: 0.01
+  target_update_every: 2
+  iterations: 6
+  samples: 512
+  policy_share: 0.05
+  elites: 64
+  temperature: 0.5
+  momentum: 0.1
+  init_std: 2.0
+  std_start: 0.5
+  std_end: 0.05
+  std_decay_steps: 25000
+  policy_std: 0.05
+  policy_noise_clip: 0.3
+  seed_steps: 1000
+  warm_start: true

@@ -537,13 +537,12 @@ class TDMPCConfig:
     policy_noise_clip: float = param(0.3, "that noise is clipped to +-this")
     seed_steps: int = param(1000, "uniform random actions for this many steps, then plans")
     warm_start: bool = param(True, "start from the previous plan's mean, shifted")
-    replay_capacity: int = param(200000, "transitions kept (200k: a whole paper-length run)")
 
     def __post_init__(self) -> None:
         _positive(self, "latent_dim", "encoder_hidden", "mlp_hidden", "horizon", "batch_size",
                   "learning_rate", "grad_clip_norm", "rho", "tau", "target_update_every",
                   "iterations", "samples", "elites", "temperature", "init_std", "std_start",
-                  "std_end", "std_decay_steps", "replay_capacity")
+                  "std_end", "std_decay_steps")
         _non_negative(self, "consistency_coef", "reward_coef", "value_coef", "momentum",
                       "policy_share", "policy_std", "policy_noise_clip", "seed_steps")
         _require(isinstance(self.warm_start, bool), "TDMPCConfig.warm_start", self.warm_start,
@@ -582,11 +581,18 @@ class TDMPCConfig:
         return cls(mlp_hidden=96, samples=128, elites=32, iterations=4)
 
 
+#: the four methods of the paper: RunConfig.algorithm
+ALGORITHMS = ("rthcp", "td3", "rtpets", "rttdmpc")
+#: where each planning method keeps its horizon H^p (the bound on d)
+HORIZON_FIELDS = {"rthcp": "planner.horizon", "rtpets": "pets.horizon",
+                  "rttdmpc": "tdmpc.horizon"}
+
+
 @dataclass
 class RunConfig:
     """One training run: algorithm, delay handling and every section above."""
 
-    algorithm: str = param("rthcp", '"rthcp" | "td3"')
+    algorithm: str = param("rthcp", '"rthcp" | "td3" | "rtpets" | "rttdmpc"')
     seed: int = param(0, "base seed: network init, sampling, twin episodes")
     delay_steps: int = param(0, "d = H_e; 0 = calibrate (H_e,min from measured T_i)")
     inference_jitter: bool = param(False, "draw each T_i from the measured distribution")
@@ -598,10 +604,12 @@ class RunConfig:
     td3: TD3Config = field(default_factory=TD3Config)
     planner: PlannerConfig = field(default_factory=PlannerConfig)
     schedule: ScheduleConfig = field(default_factory=ScheduleConfig)
+    pets: PETSConfig = field(default_factory=PETSConfig)
+    tdmpc: TDMPCConfig = field(default_factory=TDMPCConfig)
 
     def __post_init__(self) -> None:
-        _require(self.algorithm in ("rthcp", "td3"), "RunConfig.algorithm", self.algorithm,
-                 "must be 'rthcp' or 'td3'")
+        _require(self.algorithm in ALGORITHMS, "RunConfig.algorithm", self.algorithm,
+                 f"must be one of {ALGORITHMS}")
         _non_negative(self, "delay_steps", "seed")
         _positive(self, "torch_threads")
         if self.algorithm == "td3":
@@ -609,12 +617,22 @@ class RunConfig:
                      "must be 0 (calibrate) or 1 for the TD3 baseline: it decides one action "
                      "at a time, so d > 1 would leave d - 1 ticks of every d at the fallback")
         else:
-            _require(self.delay_steps <= self.planner.horizon, "RunConfig.delay_steps",
-                     self.delay_steps, f"must be <= planner.horizon ({self.planner.horizon}): "
+            section = HORIZON_FIELDS[self.algorithm]
+            _require(self.delay_steps <= self.plan_horizon, "RunConfig.delay_steps",
+                     self.delay_steps, f"must be <= {section} ({self.plan_horizon}): "
                      "a plan of H^p actions cannot feed d > H^p ticks")
         _require(self.planner.gamma == self.td3.gamma, "PlannerConfig.gamma",
                  self.planner.gamma, f"must equal td3.gamma ({self.td3.gamma}): the planner's "
                  "gamma^H min(Q1, Q2) bootstrap completes the sum the critics learned")
+
+    @property
+    def plan_horizon(self) -> int:
+        """H^p of the run's method: the actions one decision plans (TD3: one), so the
+        largest d it can run at."""
+        if self.algorithm == "td3":
+            return 1
+        section, name = HORIZON_FIELDS[self.algorithm].split(".")
+        return getattr(getattr(self, section), name)
 
 
 # --------------------------------------------------------------------------- loading

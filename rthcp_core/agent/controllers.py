@@ -1,8 +1,10 @@
-"""The two controllers the runner (and the ROS planner node) can drive: RT-HCP and TD3.
+"""The controllers the runner (and the ROS planner node) can drive: RT-HCP, TD3, RT-PETS
+and RT-TDMPC.
 
-Both turn (state s_k, the d actions pending for ticks k..k+d-1) into actions for ticks
-k+d onwards. RT-HCP plans through the hybrid model; the TD3 baseline (d = 1) acts on s_k
-directly, as the paper's TD3 does on the robot.
+Each turns (state s_k, the d actions pending for ticks k..k+d-1) into actions for ticks
+k+d onwards. RT-HCP plans through the hybrid model, RT-PETS through its ensemble, RT-TDMPC
+in its latent space; the TD3 baseline (d = 1) acts on s_k directly, as the paper's TD3
+does on the robot.
 
 ``make_controller`` is the one place a run's controller is wired (seeds, exploration noise,
 algorithm), for the headless trainer and the ROS planner node alike.
@@ -93,9 +95,45 @@ class TD3Controller:
         return np.array([action], dtype=float)
 
 
-def make_controller(config: RunConfig, model, agent: TD3Agent,
-                    training_step: Callable[[], int]) -> RTHCPController | TD3Controller:
-    """The run's controller: RT-HCP (``config.algorithm == "rthcp"``) or TD3.
+class PlanningController:
+    """RT-PETS and RT-TDMPC: the plan as their planner returns it. Both explore through
+    their own sampling (PETS's CEM; TD-MPC's seed phase, std schedule and action noise), so
+    no noise is added here: the planner is told the training step and whether this is a
+    training episode."""
+
+    def __init__(self, planner, training_step: Callable[[], int], rng: np.random.Generator):
+        self.planner = planner
+        self.training_step = training_step
+        self.rng = rng                 # reseeded by the runners like the others'; unused
+        self.last_result = None
+
+    def reset(self) -> None:
+        self.planner.reset()
+
+    def noise_std(self) -> float:
+        """No noise on top of the plan (the planner samples its own)."""
+        return 0.0
+
+    def set_networks(self, model, agent) -> None:
+        """New weights from the next decision on (between decisions only)."""
+        self.planner.set_networks(model, agent)
+
+    def warmup(self, pending_steps: int) -> None:
+        self.planner.warmup(pending_steps)
+
+    def decide(self, state, pending, explore: bool,
+               start_tick: int | None = None) -> np.ndarray:
+        self.last_result = self.planner.plan(
+            np.asarray(state, dtype=float), np.asarray(pending, dtype=float),
+            start_tick=start_tick, step=self.training_step() if explore else None,
+            explore=explore)
+        return np.asarray(self.last_result.actions, dtype=float)
+
+
+def make_controller(config: RunConfig, model, agent,
+                    training_step: Callable[[], int]
+                    ) -> RTHCPController | TD3Controller | PlanningController:
+    """The run's controller for ``config.algorithm``: RT-HCP, TD3, RT-PETS or RT-TDMPC.
 
     Exploration draws come from ``seed + EXPLORATION_SEED_OFFSET``, the planner's sampling
     from ``seed + PLANNER_SEED_OFFSET``. The noise std follows the agent's schedule at
@@ -103,6 +141,16 @@ def make_controller(config: RunConfig, model, agent: TD3Agent,
     (``set_networks``) bring their own schedule with them.
     """
     rng = np.random.default_rng(config.seed + EXPLORATION_SEED_OFFSET)
+    if config.algorithm == "rtpets":
+        from rthcp_core.agent.pets import PETSPlanner
+        return PlanningController(PETSPlanner(model, config.pets, config.task,
+                                              seed=config.seed + PLANNER_SEED_OFFSET),
+                                  training_step, rng)
+    if config.algorithm == "rttdmpc":
+        from rthcp_core.agent.tdmpc import TDMPCPlanner
+        return PlanningController(TDMPCPlanner(agent, config.tdmpc,
+                                               seed=config.seed + PLANNER_SEED_OFFSET),
+                                  training_step, rng)
     if config.algorithm == "rthcp":
         planner = HybridPlanner(model, agent, config.planner, config.task,
                                 seed=config.seed + PLANNER_SEED_OFFSET)

@@ -30,6 +30,8 @@ Refusal: a non-finite prediction means a diverging member; a plan through it is 
 from __future__ import annotations
 
 import contextlib
+import copy
+import logging
 import math
 import time
 from typing import Any, Callable, Protocol
@@ -41,10 +43,14 @@ from torch.nn import functional as F
 
 from rthcp_core.agent.model import STATE_DIM, FitDiverged
 from rthcp_core.agent.planner import DIVERGED_RETURN, PlanResult, _checked, shifted_mean
-from rthcp_core.config import PETSConfig, TaskConfig
+from rthcp_core.agent.schedule import LearnerCore, require_network_entries
+from rthcp_core.config import PETSConfig, RunConfig, TaskConfig
+from rthcp_core.storage.checkpoint import require_finite_tensors
 from rthcp_core.system import task as task_fn
 from rthcp_core.system.task import FEATURE_DIM
 from rthcp_core.validation import InvalidInput, require_finite
+
+log = logging.getLogger(__name__)
 
 #: network input: the angle-wrapped task features plus the normalised action
 INPUT_DIM = FEATURE_DIM + 1
@@ -626,12 +632,14 @@ class PETSPlanner:
         self._previous_mean = None
         self._previous_start_tick = None
 
-    def plan(self, state: Any, pending_actions: Any,
-             start_tick: int | None = None) -> PlanResult:
+    def plan(self, state: Any, pending_actions: Any, start_tick: int | None = None,
+             step: int | None = None, explore: bool = False) -> PlanResult:
         """Plan from s_k with the d actions pending; NaN/inf is refused before any work.
 
         ``start_tick`` (k + d) aligns the warm start with the previous plan's when
         consecutive plans start more than d ticks apart. Without it the shift is d.
+        ``step`` and ``explore`` are the planners' common arguments and change nothing
+        here: PETS explores through its CEM sampling alone, in every episode alike.
         """
         shift = None
         if start_tick is not None and self._previous_start_tick is not None:
@@ -650,3 +658,51 @@ class PETSPlanner:
         self._previous_mean = result.mean
         self._previous_start_tick = None if start_tick is None else int(start_tick)
         return result
+
+
+class PETSLearner(LearnerCore):
+    """RT-PETS learning: after every episode the ensemble is refitted on all of D_real
+    (PETS's protocol); there is no policy or value function, and nothing is learned during
+    an episode. The fit runs on a copy, which replaces ``model`` when it succeeds, so a
+    controller planning with the old ensemble is never handed one that is half-fitted; a
+    fit that diverges is refused (counted, logged) and the old ensemble stays."""
+
+    FORMAT = "rthcp-pets-1"
+
+    def __init__(self, config: RunConfig, capacity: int | None = None):
+        super().__init__(config, capacity)
+        self.model = ProbabilisticEnsemble(config.pets, config.seed)
+
+    def between_episodes(self, step: int) -> bool:
+        if len(self.real) < 2:
+            return False
+        t0 = time.perf_counter()
+        data = self.real.arrays()
+        fitted = copy.deepcopy(self.model)
+        try:
+            result = fitted.fit(data["state"], data["action"], data["next_state"],
+                                generator=self.generator)
+        except FitDiverged as err:
+            self.stats.failed_model_fits += 1
+            log.warning("ensemble refit on %d transitions refused (%d so far), the previous "
+                        "ensemble is kept: %s", len(self.real), self.stats.failed_model_fits,
+                        err)
+            return False
+        finally:
+            self.stats.update_seconds += time.perf_counter() - t0
+        self.model = fitted
+        self.stats.model_fits += 1
+        self.stats.last_model_loss = float(result["loss_last"])
+        self.stats.version += 1
+        log.info("ensemble refit %d on %d transitions: NLL %.4g -> %.4g (%.1f s)",
+                 self.stats.model_fits, len(self.real), result["loss_first"],
+                 result["loss_last"], time.perf_counter() - t0)
+        return True
+
+    def _network_states(self) -> dict:
+        require_finite_tensors("model", self.model.state_dict())
+        return {"model": self.model.state_dict()}
+
+    def _load_network_states(self, payload: dict) -> None:
+        require_network_entries(payload, ("model",))
+        self.model.load_state_dict(payload["model"])

@@ -41,6 +41,8 @@ class LearnerStats:
     refused_transitions: int = 0          # recorded ones D_real refused (learn_recorded)
     imagined_transitions: int = 0
     td3_updates: int = 0
+    tdmpc_updates: int = 0                # RT-TDMPC: model, value and policy steps
+    refused_updates: int = 0              # RT-TDMPC steps refused (non-finite): weights kept
     model_fits: int = 0
     failed_model_fits: int = 0            # refits refused (non-finite loss): old model kept
     imagination_rounds: int = 0
@@ -52,8 +54,8 @@ class LearnerStats:
 
 
 #: LearnerStats fields a checkpoint carries; the data sizes are re-read from the buffers
-_RESUMED_STATS = ("td3_updates", "model_fits", "failed_model_fits", "imagination_rounds",
-                  "last_critic_loss", "last_actor_loss", "last_model_loss", "update_seconds")
+_RESUMED_STATS = ("td3_updates", "tdmpc_updates", "refused_updates", "model_fits",
+                  "failed_model_fits", "imagination_rounds", "last_critic_loss", "last_actor_loss", "last_model_loss", "update_seconds")
 
 
 #: config fields a checkpoint's weights depend on (a dotted name covers its whole section):
@@ -65,7 +67,10 @@ _RESUMED_STATS = ("td3_updates", "model_fits", "failed_model_fits", "imagination
 WEIGHTS_DEPEND_ON = ("algorithm", "task.period_s", "task.max_voltage_v", "task.rotor_limit_cos",
                      "task.velocity_estimate",
                      "physics", "model.kind", "model.hidden_units", "model.hidden_layers",
-                     "model.prior_substeps", "td3.hidden_sizes", "td3.gamma")
+                     "model.prior_substeps", "td3.hidden_sizes", "td3.gamma",
+                     "pets.members", "pets.hidden_units", "pets.hidden_layers",
+                     "tdmpc.latent_dim", "tdmpc.encoder_hidden", "tdmpc.mlp_hidden",
+                     "tdmpc.gamma")
 
 
 def flat_config(tree: Any, prefix: str = "") -> dict[str, Any]:
@@ -113,8 +118,18 @@ def _due(step: int, last_step: int, every: int) -> bool:
     return last_step < 0 or step - last_step >= every
 
 
-class Learner:
-    """Model + TD3 + buffers + the schedule that trains them."""
+class LearnerCore:
+    """What the learner of every method shares: the real data D_real, the counters, the
+    random streams, the recorded-data path and the checkpoint envelope.
+
+    A method's learner sets ``model`` and ``agent`` (the networks its controller plans
+    with; either may be None), overrides the schedule hooks ``after_step`` and
+    ``between_episodes``, and says what its checkpoint holds beyond the envelope
+    (``_network_states`` / ``_load_network_states``, ``_schedule_meta``).
+    """
+
+    #: the checkpoint format this learner writes and reads
+    FORMAT = ""
 
     def __init__(self, config: RunConfig, capacity: int | None = None):
         self.config = config
@@ -122,21 +137,11 @@ class Learner:
         self.rng = np.random.default_rng(seed + 1)
         self.generator = torch.Generator().manual_seed(seed + 2)
         torch.manual_seed(seed)
-        capacity = capacity or max(config.schedule.total_steps + 1000, 10_000)
-        self.real = ReplayBuffer(capacity)
-        self.imagined = ReplayBuffer(max(capacity,
-                                         config.schedule.imagination_rollouts
-                                         * config.schedule.imagination_horizon * 20))
-        self.model = make_model(config.model, config.physics, config.task)
-        self.agent = TD3Agent(config.td3, seed)
+        self.capacity = capacity or max(config.schedule.total_steps + 1000, 10_000)
+        self.real = ReplayBuffer(self.capacity)
         self.stats = LearnerStats()
-        self._last_fit_step = -1
-        self._last_imagination_step = -1
-        self._episode_id = 0
-
-    @property
-    def uses_model(self) -> bool:
-        return self.config.algorithm == "rthcp"
+        self.model: Any = None
+        self.agent: Any = None
 
     # ------------------------------------------------------------------ data
     def observe(self, state, action: float, reward: float, next_state, terminated: bool,
@@ -168,6 +173,138 @@ class Learner:
             if learn:
                 self.after_step(self.stats.observed_transitions)
         return learn and self.between_episodes(self.stats.observed_transitions)
+
+    def exploration_std(self, step: int) -> float:
+        """The std of the noise on executed actions at ``step`` (0: the method explores
+        through its planner's sampling)."""
+        return 0.0
+
+    # ------------------------------------------------------------------ schedule hooks
+    def after_step(self, step: int) -> int:
+        """Updates after one environment step; returns how many were done."""
+        return 0
+
+    def between_episodes(self, step: int) -> bool:
+        """Work while the robot is reset; True if the planning networks changed."""
+        return False
+
+    # ------------------------------------------------------------------ checkpoints
+    def _network_states(self) -> dict:
+        """The checkpoint's network entries (state dicts), refused when not finite."""
+        raise NotImplementedError
+
+    def _load_network_states(self, payload: dict) -> None:
+        """Load what ``_network_states`` wrote, after checking it."""
+        raise NotImplementedError
+
+    def _schedule_meta(self) -> dict:
+        """Where the schedule stands, beyond the step (the meta entry)."""
+        return {}
+
+    def _load_schedule_meta(self, meta: dict) -> None:
+        pass
+
+    def checkpoint_payload(self, step: int, episode: int) -> dict:
+        """Everything to resume; InvalidInput naming the tensor if a weight is not finite
+        (a diverged update): such a checkpoint must never be written or announced."""
+        return {
+            "format": self.FORMAT,
+            "config": to_dict(self.config),
+            **self._network_states(),
+            "replay": self.real.state_dict(),
+            # batch sampling and imagination noise go on where they stopped
+            "random": {"rng": self.rng.bit_generator.state,
+                       "generator": self.generator.get_state()},
+            "meta": {"step": int(step), "episode": int(episode),
+                     "version": int(self.stats.version),
+                     "algorithm": self.config.algorithm,
+                     **self._schedule_meta(),
+                     "stats": {name: getattr(self.stats, name) for name in _RESUMED_STATS}},
+        }
+
+    @staticmethod
+    def _restored(buffer: ReplayBuffer, state: dict) -> ReplayBuffer:
+        """A buffer as saved; a run resumed with another total_steps has another capacity.
+
+        A larger buffer gets the transitions oldest first (the ring order the model fit
+        relies on); a smaller one would drop data, so the saved capacity is kept instead.
+        """
+        saved_capacity = int(state.get("capacity", buffer.capacity))
+        if saved_capacity >= buffer.capacity:
+            restored = ReplayBuffer(saved_capacity)
+            restored.load_state_dict(state)
+            return restored
+        saved = ReplayBuffer(saved_capacity)
+        saved.load_state_dict(state)
+        data = saved.arrays()
+        restored = ReplayBuffer(buffer.capacity)
+        restored.add_batch(data["state"], data["action"], data["reward"],
+                           data["next_state"], data["terminated"], data["episode_id"])
+        return restored
+
+    def load_payload(self, payload: dict, with_replay: bool = True) -> dict:
+        """Restore networks (and data); returns the payload's meta. Raises on a mismatch.
+
+        Checked before anything is changed: a checkpoint of another configuration
+        (``require_same_networks``: ConfigError naming the fields, so a node exits 2 with
+        the reason, not a traceback of weights that do not fit) and non-finite weights
+        (InvalidInput naming the tensor).
+        """
+        if payload.get("format") != self.FORMAT:
+            raise ValueError(f"checkpoint format {payload.get('format')!r}: "
+                             f"expected {self.FORMAT!r}")
+        if not isinstance(payload.get("meta"), dict):
+            raise InvalidInput(f"checkpoint payload['meta'] is "
+                               f"{type(payload.get('meta')).__name__}: expected a mapping")
+        if "config" in payload:
+            require_same_networks(payload["config"], self.config, "the checkpoint")
+        self._load_network_states(payload)
+        meta = payload["meta"]
+        if "random" in payload:                      # older checkpoints: none
+            self.rng.bit_generator.state = payload["random"]["rng"]
+            self.generator.set_state(payload["random"]["generator"])
+        if with_replay and "replay" in payload:
+            self.real = self._restored(self.real, payload["replay"])
+        self._load_schedule_meta(meta)
+        self.stats.version = int(meta.get("version", 0))
+        for name, value in meta.get("stats", {}).items():   # older checkpoints: none
+            if name in _RESUMED_STATS:
+                setattr(self.stats, name, type(getattr(self.stats, name))(value))
+        self.stats.real_transitions = len(self.real)
+        if with_replay:     # the data it was observed with is back (a recording-fed
+            # learner observes its recordings again instead)
+            self.stats.observed_transitions = int(meta["step"])
+        return meta
+
+
+def require_network_entries(payload: dict, keys: tuple[str, ...]) -> None:
+    """Each of ``keys`` a mapping of finite tensors in the payload, else InvalidInput
+    naming it."""
+    for key in keys:
+        if not isinstance(payload.get(key), dict):
+            raise InvalidInput(f"checkpoint payload[{key!r}] is "
+                               f"{type(payload.get(key)).__name__}: expected a mapping")
+        require_finite_tensors(f"checkpoint {key}", payload[key])
+
+
+class Learner(LearnerCore):
+    """RT-HCP (and the TD3 baseline): model + TD3 + buffers + the schedule that trains them."""
+
+    FORMAT = CHECKPOINT_FORMAT
+
+    def __init__(self, config: RunConfig, capacity: int | None = None):
+        super().__init__(config, capacity)
+        self.imagined = ReplayBuffer(max(self.capacity,
+                                         config.schedule.imagination_rollouts
+                                         * config.schedule.imagination_horizon * 20))
+        self.model = make_model(config.model, config.physics, config.task)
+        self.agent = TD3Agent(config.td3, config.seed)
+        self._last_fit_step = -1
+        self._last_imagination_step = -1
+
+    @property
+    def uses_model(self) -> bool:
+        return self.config.algorithm == "rthcp"
 
     def exploration_std(self, step: int) -> float:
         return self.agent.exploration_std(step)
@@ -289,87 +426,28 @@ class Learner:
                  f"{self.config.td3.batch_size})", time.perf_counter() - t0)
 
     # ------------------------------------------------------------------ checkpoints
-    def checkpoint_payload(self, step: int, episode: int) -> dict:
-        """Everything to resume; InvalidInput naming the tensor if a weight is not finite
-        (a diverged TD3 update): such a checkpoint must never be written or announced."""
+    def _network_states(self) -> dict:
         require_finite_tensors("model", self.model.state_dict())
         require_finite_tensors("agent", self.agent.state_dict())
-        return {
-            "format": CHECKPOINT_FORMAT,
-            "config": to_dict(self.config),
-            "model": self.model.state_dict(),
-            "agent": self.agent.state_dict(),
-            "replay": self.real.state_dict(),
-            "imagined": self.imagined.state_dict(),
-            # batch sampling and imagination noise go on where they stopped
-            "random": {"rng": self.rng.bit_generator.state,
-                       "generator": self.generator.get_state()},
-            "meta": {"step": int(step), "episode": int(episode),
-                     "version": int(self.stats.version),
-                     "algorithm": self.config.algorithm,
-                     "last_fit_step": int(self._last_fit_step),
-                     "last_imagination_step": int(self._last_imagination_step),
-                     "stats": {name: getattr(self.stats, name) for name in _RESUMED_STATS}},
-        }
+        return {"model": self.model.state_dict(), "agent": self.agent.state_dict(),
+                "imagined": self.imagined.state_dict()}
 
-    @staticmethod
-    def _restored(buffer: ReplayBuffer, state: dict) -> ReplayBuffer:
-        """A buffer as saved; a run resumed with another total_steps has another capacity.
-
-        A larger buffer gets the transitions oldest first (the ring order the model fit
-        relies on); a smaller one would drop data, so the saved capacity is kept instead.
-        """
-        saved_capacity = int(state.get("capacity", buffer.capacity))
-        if saved_capacity >= buffer.capacity:
-            restored = ReplayBuffer(saved_capacity)
-            restored.load_state_dict(state)
-            return restored
-        saved = ReplayBuffer(saved_capacity)
-        saved.load_state_dict(state)
-        data = saved.arrays()
-        restored = ReplayBuffer(buffer.capacity)
-        restored.add_batch(data["state"], data["action"], data["reward"],
-                           data["next_state"], data["terminated"], data["episode_id"])
-        return restored
-
-    def load_payload(self, payload: dict, with_replay: bool = True) -> dict:
-        """Restore networks (and data); returns the payload's meta. Raises on a mismatch.
-
-        Checked before anything is changed: a checkpoint of another configuration
-        (``require_same_networks``: ConfigError naming the fields, so a node exits 2 with
-        the reason, not a traceback of weights that do not fit) and non-finite weights
-        (InvalidInput naming the tensor).
-        """
-        if payload.get("format") != CHECKPOINT_FORMAT:
-            raise ValueError(f"checkpoint format {payload.get('format')!r}: "
-                             f"expected {CHECKPOINT_FORMAT!r}")
-        for key in ("model", "agent", "meta"):
-            if not isinstance(payload.get(key), dict):
-                raise InvalidInput(f"checkpoint payload[{key!r}] is "
-                                   f"{type(payload.get(key)).__name__}: expected a mapping")
-        if "config" in payload:
-            require_same_networks(payload["config"], self.config, "the checkpoint")
-        require_finite_tensors("checkpoint model", payload["model"])
-        require_finite_tensors("checkpoint agent", payload["agent"])
+    def _load_network_states(self, payload: dict) -> None:
+        require_network_entries(payload, ("model", "agent"))
         self.model.load_state_dict(payload["model"])
         self.agent.load_state_dict(payload["agent"])
-        meta = payload["meta"]
-        if "random" in payload:                      # older checkpoints: none
-            self.rng.bit_generator.state = payload["random"]["rng"]
-            self.generator.set_state(payload["random"]["generator"])
-        if with_replay and "replay" in payload:
-            self.real = self._restored(self.real, payload["replay"])
-        if with_replay and "imagined" in payload:          # older checkpoints: none
-            self.imagined = self._restored(self.imagined, payload["imagined"])
+
+    def _schedule_meta(self) -> dict:
+        return {"last_fit_step": int(self._last_fit_step),
+                "last_imagination_step": int(self._last_imagination_step)}
+
+    def _load_schedule_meta(self, meta: dict) -> None:
         self._last_fit_step = int(meta.get("last_fit_step", -1))
         self._last_imagination_step = int(meta.get("last_imagination_step", -1))
-        self.stats.version = int(meta.get("version", 0))
-        for name, value in meta.get("stats", {}).items():   # older checkpoints: none
-            if name in _RESUMED_STATS:
-                setattr(self.stats, name, type(getattr(self.stats, name))(value))
-        self.stats.real_transitions = len(self.real)
+
+    def load_payload(self, payload: dict, with_replay: bool = True) -> dict:
+        meta = super().load_payload(payload, with_replay)
+        if with_replay and "imagined" in payload:          # older checkpoints: none
+            self.imagined = self._restored(self.imagined, payload["imagined"])
         self.stats.imagined_transitions = len(self.imagined)
-        if with_replay:     # the data it was observed with is back (a recording-fed
-            # learner observes its recordings again instead)
-            self.stats.observed_transitions = int(meta["step"])
         return meta

@@ -32,7 +32,9 @@ schedule (1 -> H over the first steps) are left out: sampling is uniform and H f
 from __future__ import annotations
 
 import copy
+import logging
 import math
+import time
 from dataclasses import dataclass
 from typing import Any, Protocol
 
@@ -41,9 +43,13 @@ import torch
 from torch import Tensor, nn
 
 from rthcp_core.agent.planner import shifted_mean
-from rthcp_core.config import TDMPCConfig
+from rthcp_core.agent.schedule import LearnerCore, require_network_entries
+from rthcp_core.config import RunConfig, TDMPCConfig
+from rthcp_core.storage.checkpoint import require_finite_tensors
 from rthcp_core.system import task
 from rthcp_core.validation import InvalidInput, require_finite
+
+log = logging.getLogger(__name__)
 
 #: the Furuta pendulum has one actuator: a normalised voltage
 ACTION_DIM = 1
@@ -565,6 +571,10 @@ class TDMPCPlanner:
     with the std floor of that step, and exploration noise on the plan.
     """
 
+    #: the hybrid planner's compile diagnostics, for callers that report them (eager here)
+    compiled = False
+    compile_error: str | None = None
+
     def __init__(self, agent: TDMPCAgent, cfg: TDMPCConfig, seed: int) -> None:
         self.agent = agent
         self.cfg = cfg
@@ -576,6 +586,10 @@ class TDMPCPlanner:
     def set_agent(self, agent: TDMPCAgent) -> None:
         """Plan with these weights from the next decision on."""
         self.agent = agent
+
+    def set_networks(self, model: Any, agent: TDMPCAgent) -> None:
+        """The controllers' common call: TD-MPC's networks are all in ``agent``."""
+        self.set_agent(agent)
 
     def reset(self) -> None:
         """Forget the warm start (a new episode: the previous plan says nothing about it)."""
@@ -624,3 +638,67 @@ class TDMPCPlanner:
                                start_latent=z0.numpy().astype(np.float64),
                                mean=np.zeros(horizon), std=np.full(horizon, self.cfg.init_std),
                                predicted_return=math.nan, elite_return=math.nan)
+
+
+class TDMPCLearner(LearnerCore):
+    """RT-TDMPC learning: once ``tdmpc.seed_steps`` transitions were taken (uniform random
+    actions, the planner's seed phase), ``schedule.updates_per_step`` TD-MPC updates after
+    every environment step on subsequences of D_real. The subsequences come from a
+    ``SequenceReplay`` kept beside D_real (rebuilt from it on a resume). An update that goes
+    non-finite is refused with every weight as it was (counted, logged)."""
+
+    FORMAT = "rthcp-tdmpc-1"
+
+    def __init__(self, config: RunConfig, capacity: int | None = None):
+        super().__init__(config, capacity)
+        self.agent = TDMPCAgent(config.tdmpc, config.seed)
+        self.sequences = SequenceReplay(self.capacity, config.tdmpc.horizon)
+
+    def observe(self, state, action: float, reward: float, next_state, terminated: bool,
+                episode_id: int) -> None:
+        super().observe(state, action, reward, next_state, terminated, episode_id)
+        self.sequences.add(state, action, reward, next_state, bool(terminated),
+                           int(episode_id))
+
+    def after_step(self, step: int) -> int:
+        cfg = self.config.tdmpc
+        if step < cfg.seed_steps or len(self.sequences) < cfg.batch_size:
+            return 0
+        t0 = time.perf_counter()
+        done = 0
+        for _ in range(self.config.schedule.updates_per_step):
+            try:
+                losses = self.agent.update(self.sequences.sample(cfg.batch_size, self.rng))
+            except InvalidInput as err:
+                self.stats.refused_updates += 1
+                log.warning("TD-MPC update refused (%d so far), weights kept: %s",
+                            self.stats.refused_updates, err)
+                continue
+            done += 1
+            self.stats.tdmpc_updates += 1
+            self.stats.last_model_loss = losses["total_loss"]
+            self.stats.last_critic_loss = losses["value_loss"]
+            self.stats.last_actor_loss = losses["pi_loss"]
+        self.stats.update_seconds += time.perf_counter() - t0
+        if done:
+            self.stats.version += 1
+        return done
+
+    def _network_states(self) -> dict:
+        state = self.agent.state_dict()
+        require_finite_tensors("agent", state)
+        return {"agent": state}
+
+    def _load_network_states(self, payload: dict) -> None:
+        require_network_entries(payload, ("agent",))
+        self.agent.load_state_dict(payload["agent"])
+
+    def load_payload(self, payload: dict, with_replay: bool = True) -> dict:
+        meta = super().load_payload(payload, with_replay)
+        self.sequences = SequenceReplay(self.capacity, self.config.tdmpc.horizon)
+        data = self.real.arrays()
+        for i in range(len(self.real)):
+            self.sequences.add(data["state"][i], float(data["action"][i]),
+                               float(data["reward"][i]), data["next_state"][i],
+                               bool(data["terminated"][i]), int(data["episode_id"][i]))
+        return meta

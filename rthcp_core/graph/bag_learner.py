@@ -35,7 +35,7 @@ import time
 from pathlib import Path
 from typing import Any, Callable, Iterable
 
-from rthcp_core.agent.schedule import Learner
+from rthcp_core.agent.methods import make_learner
 from rthcp_core.config import ConfigError, RunConfig
 from rthcp_core.graph.node_params import LearnerParams
 from rthcp_core.graph.transitions import EpisodeData, TransitionBuilder
@@ -78,7 +78,7 @@ class BagLearner:
         self.bag_root = Path(params.bag_dir)
         self.checkpoint_dir = Path(params.checkpoint_dir)
         self.checkpoint_dir.mkdir(parents=True, exist_ok=True)
-        self.learner = Learner(run)
+        self.learner = make_learner(run)
         self.builder = TransitionBuilder(run.task)
         self.processed: set[str] = set()
         self.learned: set[str] = set()       # splits whose data the networks have seen

@@ -190,15 +190,31 @@ def networks_from_payload(payload: Mapping[str, Any], expected: Any = None
     from rthcp_core.config import RunConfig, from_dict
     from rthcp_core.storage.checkpoint import require_finite_tensors
 
-    for key in ("config", "model", "agent", "meta"):
+    def require_mapping(key: str) -> None:
         if key not in payload:
             raise InvalidInput(f"checkpoint payload lacks {key!r} (has {sorted(payload)})")
         if not isinstance(payload[key], Mapping):
             raise InvalidInput(f"checkpoint payload[{key!r}] is a "
                                f"{type(payload[key]).__name__}: expected a mapping")
+
+    require_mapping("config")
+    require_mapping("meta")
     config = from_dict(RunConfig, dict(payload["config"]), "checkpoint config")
     if expected is not None:
         require_same_networks(dict(payload["config"]), expected, "the checkpoint")
+    if config.algorithm in ("rtpets", "rttdmpc"):
+        # the method's own learner checks and loads its entries (no replay: a planner
+        # plans, it does not learn)
+        from rthcp_core.agent.methods import make_learner
+        learner = make_learner(config, capacity=1)
+        try:
+            meta = learner.load_payload(dict(payload), with_replay=False)
+        except (RuntimeError, KeyError, TypeError, ValueError) as err:
+            raise InvalidInput(f"checkpoint networks do not load: {type(err).__name__}: "
+                               f"{str(err)[:300]}") from None
+        return learner.model, learner.agent, dict(meta)
+    require_mapping("model")
+    require_mapping("agent")
     require_finite_tensors("checkpoint model", payload["model"])
     require_finite_tensors("checkpoint agent", payload["agent"])
     model = make_model(config.model, config.physics, config.task)

@@ -25,8 +25,7 @@ from typing import Any, Callable, Sequence
 import numpy as np
 
 from rthcp_core.agent.controllers import make_controller
-from rthcp_core.agent.model import make_model
-from rthcp_core.agent.td3 import TD3Agent
+from rthcp_core.agent.methods import fresh_networks
 from rthcp_core.config import ConfigError, RunConfig
 from rthcp_core.graph.diagnostics import Rolling
 from rthcp_core.graph.node_params import PlannerParams
@@ -57,8 +56,7 @@ def start_networks(run: RunConfig, checkpoint: str) -> tuple[Any, Any, int, int]
     from the run, version -1.
     """
     if not checkpoint:
-        return (make_model(run.model, run.physics, run.task, seed=run.seed),
-                TD3Agent(run.td3, run.seed), -1, 0)
+        return (*fresh_networks(run), -1, 0)
     try:
         model, agent, meta = networks_from_payload(load_checkpoint(checkpoint), expected=run)
     except (CheckpointError, InvalidInput, ConfigError) as err:
@@ -75,23 +73,24 @@ def choose_delay(run: RunConfig, controller: Any, plans: int, margin: float, log
     again ``pause_s`` later when a stall made the plan horizon too short."""
     if run.algorithm == "td3":
         return 1
-    if run.delay_steps > 0:             # RunConfig refuses d > planner.horizon
+    if run.delay_steps > 0:             # RunConfig refuses d > the method's H^p
         logger.info(f"d = {run.delay_steps} (fixed by delay_steps)")
         return run.delay_steps
     from rthcp_core.headless.calibrate import (calibrated_delay, decision_times, format_table,
                                                table_row)
     times = decision_times if times is None else times
-    cfg, period_s = run.planner, run.task.period_s
+    cfg, period_s, horizon = run.planner, run.task.period_s, run.plan_horizon
+    settings = (f"P={cfg.population} I={cfg.iterations} threads={cfg.threads} "
+                f"dtype={cfg.dtype}" if run.algorithm == "rthcp" else run.algorithm)
 
     def measure() -> dict:
         row = table_row(times(controller, n=plans, pending_steps=2, warmup=5, seed=run.seed),
-                        cfg.horizon, period_s)
-        logger.info(f"calibration (Table I), P={cfg.population} I={cfg.iterations} "
-                    f"threads={cfg.threads} dtype={cfg.dtype}, {row['n']} plans:\n"
+                        horizon, period_s)
+        logger.info(f"calibration (Table I), {settings}, {row['n']} plans:\n"
                     f"{format_table([row])}")
         return row
 
-    d, _ = calibrated_delay(measure, cfg.horizon, period_s, margin, pause_s=pause_s)
+    d, _ = calibrated_delay(measure, horizon, period_s, margin, pause_s=pause_s)
     logger.info(f"-> d = H_e,min({margin} x T_i p99) = {d} ({d * period_s * 1e3:.0f} ms)")
     return d
 
@@ -320,7 +319,7 @@ class PlannerWorker:
         realtime priority, the plan topic's subscribers, the joint states it refused)."""
         return {"algorithm": self.run.algorithm, "d": self.delay_steps,
                 "realtime": realtime, "plan_subscribers": plan_subscribers,
-                "horizon": self.run.planner.horizon,
+                "horizon": self.run.plan_horizon,
                 "compiled": self.hybrid is not None and self.hybrid.compiled,
                 "compile_error": (self.hybrid.compile_error or "") if self.hybrid else "",
                 "t_i_ms_p50": self.plan_times_ms.percentile(50),

@@ -14,7 +14,6 @@ time (25,000 plans), and they need nothing from the training but a copy of the w
 """
 from __future__ import annotations
 
-import io
 import os
 import subprocess
 import sys
@@ -31,14 +30,10 @@ import torch
 
 from rthcp_core.agent.controllers import (EXPLORATION_SEED_OFFSET, PLANNER_SEED_OFFSET,
                                           make_controller)
-from rthcp_core.agent.model import make_model
-from rthcp_core.agent.td3 import TD3Agent
+from rthcp_core.agent.methods import fresh_networks, load_snapshot
 from rthcp_core.config import RunConfig, from_dict, to_dict
 from rthcp_core.headless.runner import EpisodeResult, make_runner
 from rthcp_core.system.twin import make_env
-
-#: the agent's networks an evaluation plans with (the targets and optimisers stay behind)
-_EVALUATED_NETS = ("actor", "critic1", "critic2")
 
 #: keys that set the streams of an evaluation episode apart from each other
 _PLANNER_STREAM, _JITTER_STREAM = 0, 1
@@ -94,15 +89,6 @@ def play_episodes(config: RunConfig, controller, delay_steps: int, plan_times_s:
     return results
 
 
-def snapshot_weights(model: torch.nn.Module, agent: TD3Agent) -> bytes:
-    """The model's and the policy's weights, serialised (a copy: training goes on)."""
-    buffer = io.BytesIO()
-    torch.save({"model": model.state_dict(),
-                "agent": {name: getattr(agent, name).state_dict() for name in _EVALUATED_NETS}},
-               buffer)
-    return buffer.getvalue()
-
-
 class Evaluator:
     """Noise-free episodes with the weights of a snapshot, on a twin and planner of its own."""
 
@@ -111,17 +97,13 @@ class Evaluator:
         self.config = config
         self.delay_steps = delay_steps
         self.plan_times_s = list(plan_times_s or [])
-        self.model = make_model(config.model, config.physics, config.task)
-        self.agent = TD3Agent(config.td3, config.seed)
+        self.model, self.agent = fresh_networks(config, seed_model=False)
         self.controller = make_controller(config, self.model, self.agent,
                                           training_step=lambda: 0)
         self.controller.warmup(delay_steps)
 
     def run(self, weights: bytes, episodes: range, seed: int) -> list[EpisodeResult]:
-        state = torch.load(io.BytesIO(weights), weights_only=True)
-        self.model.load_state_dict(state["model"])
-        for name in _EVALUATED_NETS:
-            getattr(self.agent, name).load_state_dict(state["agent"][name])
+        load_snapshot(self.model, self.agent, weights)
         self.controller.set_networks(self.model, self.agent)
         return play_episodes(self.config, self.controller, self.delay_steps,
                              self.plan_times_s, make_env(self.config), seed, episodes)

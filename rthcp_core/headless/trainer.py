@@ -1,8 +1,8 @@
 """Headless training and evaluation on the twin: the main job behind `rthcp train/evaluate`.
 
-One path for both algorithms: RT-HCP (hybrid model + CEM d-step MPC + TD3) and the TD3
-baseline run in the same delay-MDP runner, with the same twin, task and evaluation, so
-their learning curves compare under identical conditions.
+One path for every algorithm: RT-HCP (hybrid model + CEM d-step MPC + TD3), the TD3
+baseline, RT-PETS and RT-TDMPC run in the same delay-MDP runner, with the same twin, task
+and evaluation, so their learning curves compare under identical conditions.
 """
 from __future__ import annotations
 
@@ -22,12 +22,12 @@ import torch
 import yaml
 
 from rthcp_core.agent.controllers import make_controller
-from rthcp_core.agent.planner import HybridPlanner
-from rthcp_core.agent.schedule import Learner, config_differences
+from rthcp_core.agent.methods import make_learner, snapshot_networks
+from rthcp_core.agent.schedule import LearnerCore, config_differences
 from rthcp_core.config import ConfigError, RunConfig, from_dict, to_dict
 from rthcp_core.headless.calibrate import calibrated_delay, decision_times
 from rthcp_core.headless.evaluation import (BackgroundEvaluations, EvaluationJob, evaluate_beside,
-                                            make_evaluations, play_episodes, snapshot_weights)
+                                            make_evaluations, play_episodes)
 from rthcp_core.headless.metrics import episode_metrics, report_json, summarise
 from rthcp_core.headless.plots import learning_curve, trajectory
 from rthcp_core.headless.runner import make_runner
@@ -47,9 +47,9 @@ EVAL_FIELDS = ["step", "episodes", "wall_s", "eval_return_mean", "eval_return_st
 class Agent:
     """What a run controls with: the learner's networks wrapped in a controller."""
 
-    learner: Learner
+    learner: LearnerCore
     controller: object
-    planner: HybridPlanner | None
+    planner: object | None            # the controller's planner (TD3: none)
     delay_steps: int
     plan_times_s: list
     step_ref: dict                 # the training step, read by the exploration schedule
@@ -65,10 +65,10 @@ class Agent:
             self.planner.generator.set_state(state["planner"])
 
 
-def build_agent(config: RunConfig, learner: Learner | None = None) -> Agent:
+def build_agent(config: RunConfig, learner: LearnerCore | None = None) -> Agent:
     """Learner + controller; d from the config, or calibrated from measured T_i."""
     torch.set_num_threads(config.torch_threads)
-    learner = learner or Learner(config)
+    learner = learner or make_learner(config)
     step_ref = {"step": 0}
     controller = make_controller(config, learner.model, learner.agent,
                                  training_step=lambda: step_ref["step"])
@@ -89,8 +89,7 @@ def build_agent(config: RunConfig, learner: Learner | None = None) -> Agent:
             return {"p99_ms": float(np.percentile(times, 99)) * 1e3}
         # the same rule as the planner node: re-measured if one stall sets d past H^p
         # (TD3's "plan" is one action)
-        horizon = config.planner.horizon if planner is not None else 1
-        delay, _ = calibrated_delay(measure, horizon, config.task.period_s)
+        delay, _ = calibrated_delay(measure, config.plan_horizon, config.task.period_s)
         if delay != pending_steps:
             controller.warmup(delay)   # compiled for this d now, not inside the first episode
     return Agent(learner, controller, planner, delay, times, step_ref)
@@ -116,7 +115,7 @@ def evaluate_episodes(config: RunConfig, agent: Agent, episodes: int, seed: int,
     (started, closed here), it plays the first half of them meanwhile: the same episodes."""
     if worker is None:
         return play_here(config, agent, seed)(range(episodes))
-    weights = snapshot_weights(agent.learner.model, agent.learner.agent)
+    weights = snapshot_networks(agent.learner.model, agent.learner.agent)
     return evaluate_beside(worker, weights, seed, episodes, play_here(config, agent, seed))
 
 
@@ -138,7 +137,7 @@ def train(config: RunConfig, output_dir: str | Path, progress: bool = True,
     if not resume:
         _set_aside_previous_run(out)
     (out / "checkpoints").mkdir(parents=True, exist_ok=True)
-    learner = Learner(config)
+    learner = make_learner(config)
     step = episode = 0
     elapsed_wall_s = elapsed_cpu_s = 0.0
     rows: list[dict] = []
@@ -211,7 +210,7 @@ def train(config: RunConfig, output_dir: str | Path, progress: bool = True,
                 evaluations.submit(EvaluationJob(
                     step=step, episodes_trained=episode, wall_s=time.perf_counter() - t0,
                     train_return=train_return, episodes=episodes, seed=eval_seed,
-                    weights=snapshot_weights(learner.model, learner.agent)),
+                    weights=snapshot_networks(learner.model, learner.agent)),
                     play_here(config, agent, eval_seed) if finished else None)
                 submitted += 1
                 last_evaluated = step
@@ -333,11 +332,11 @@ def with_trained_delay(config: RunConfig, meta: dict) -> RunConfig:
 EVALUATION_SEED = 123_456
 
 
-def load_policy(checkpoint: str | Path) -> tuple[RunConfig, Learner]:
+def load_policy(checkpoint: str | Path) -> tuple[RunConfig, LearnerCore]:
     """A checkpoint's config (with the d its run planned with) and its loaded learner."""
     payload = load_checkpoint(checkpoint)
     config = from_dict(RunConfig, payload["config"])
-    learner = Learner(config)
+    learner = make_learner(config)
     return with_trained_delay(config, learner.load_payload(payload, with_replay=False)), learner
 
 

@@ -9,11 +9,12 @@ import pytest
 import torch
 from test_trainer import TINY_RTHCP
 
+from rthcp_core.agent.methods import snapshot_networks
 from rthcp_core.agent.schedule import Learner
 from rthcp_core.config import RunConfig, ScheduleConfig
 from rthcp_core.headless.evaluation import (BackgroundEvaluations, EvaluationFailed, EvaluationJob,
                                             Evaluator, InlineEvaluations, evaluate_beside,
-                                            make_evaluations, snapshot_weights, worker_share)
+                                            make_evaluations, worker_share)
 from rthcp_core.headless.trainer import train
 from rthcp_core.storage.checkpoint import latest_checkpoint, load_checkpoint
 
@@ -84,7 +85,7 @@ def _played(results):
 
 def test_an_evaluation_episode_is_a_function_of_its_weights_and_seed_alone():
     learner = Learner(TINY_RTHCP)
-    weights = snapshot_weights(learner.model, learner.agent)
+    weights = snapshot_networks(learner.model, learner.agent)
     evaluator = Evaluator(TINY_RTHCP, delay_steps=1)
     first = _played(evaluator.run(weights, range(3), seed=5))
     assert _played(evaluator.run(weights, range(3), seed=5)) == first
@@ -97,7 +98,7 @@ def test_an_evaluation_episode_is_a_function_of_its_weights_and_seed_alone():
 
 def test_an_evaluation_shared_with_the_worker_plays_the_same_episodes_in_order():
     learner = Learner(TINY_RTHCP)
-    weights = snapshot_weights(learner.model, learner.agent)
+    weights = snapshot_networks(learner.model, learner.agent)
     here = Evaluator(TINY_RTHCP, delay_steps=1)
     asked = []
 
@@ -123,7 +124,7 @@ def test_a_failing_worker_is_reported_with_its_reason():
 
 def test_the_worker_answers_in_order_and_only_waits_where_asked():
     learner = Learner(TINY_RTHCP)
-    weights = snapshot_weights(learner.model, learner.agent)
+    weights = snapshot_networks(learner.model, learner.agent)
     evaluations = BackgroundEvaluations(TINY_RTHCP, delay_steps=1, plan_times_s=[])
     try:
         for step in (0, 100, 200):
@@ -142,7 +143,7 @@ def test_the_worker_plays_its_share_while_this_process_plays_its_own():
     """Its share is handed out before this process plays, even to a worker still
     starting up (it was not: the worker sat idle until this process had played)."""
     learner = Learner(TINY_RTHCP)
-    weights = snapshot_weights(learner.model, learner.agent)
+    weights = snapshot_networks(learner.model, learner.agent)
     evaluations = BackgroundEvaluations(TINY_RTHCP, delay_steps=1, plan_times_s=[])
     handed_out = []
 
