@@ -10,7 +10,7 @@ learner:
     keep_checkpoints: 5
     nice: 10                    # the planner and the bridge come first
     diagnostics_period_s: 1.0
-    algorithm: rthcp
+    algorithm: rthcp            # rthcp | td3 | rtpets | rttdmpc (the same as the planner's)
     seed: 0
     torch_threads: 1
     schedule:

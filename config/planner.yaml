@@ -8,7 +8,7 @@ planner:
     explore_without_episode: true
     realtime_priority: 40       # SCHED_FIFO, below the bridge (50) and executor (45); 0 = normal
     diagnostics_period_s: 1.0
-    algorithm: rthcp            # rthcp | td3
+    algorithm: rthcp            # rthcp | td3 | rtpets | rttdmpc
     seed: 0
     delay_steps: 0              # d; 0 = calibrate: d = H_e,min from the measured T_i p99
     torch_threads: 1

@@ -1,17 +1,24 @@
 """Guards at the core API: a NaN or inf never reaches the planner, the buffer or the motor."""
 from __future__ import annotations
 
+import sys
+
 import numpy as np
-import torch
 
 
 class InvalidInput(ValueError):
     """A state, action or message that must be refused; the message names what was bad."""
 
 
+class CheckpointError(Exception):
+    """A checkpoint file that is missing, truncated, corrupt, foreign or of another version."""
+
+
 def require_finite(name: str, value) -> None:
     """Raise InvalidInput naming ``name`` and the offending entries if any are NaN or inf."""
-    if isinstance(value, torch.Tensor):
+    # torch is imported by whoever made a tensor: commands that never do need not load it
+    torch = sys.modules.get("torch")
+    if torch is not None and isinstance(value, torch.Tensor):
         ok = bool(torch.isfinite(value).all())
         array = value.detach().cpu().numpy() if not ok else None
     else:

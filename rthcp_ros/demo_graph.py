@@ -36,9 +36,13 @@ from datetime import datetime
 from pathlib import Path
 from typing import Any, Iterable, Mapping
 
+from rthcp_core.config import ALGORITHMS
 from rthcp_core.graph.diagnostics import parse_status
 from rthcp_ros import launcher
-from rthcp_ros.launcher import summary_from_log, validate_domain_id
+from rthcp_ros.launcher import REPO, summary_from_log, validate_domain_id
+
+#: the run configs that let the model-based baselines decide within about a tick on a CPU
+CPU_PRESETS = {"rtpets": "config/rtpets_cpu.yaml", "rttdmpc": "config/rttdmpc_cpu.yaml"}
 
 NODES = ("recorder", "learner", "executor", "planner", "bridge")   # start order
 STOP_ORDER = ("bridge", "executor", "planner", "recorder", "learner")
@@ -115,6 +119,12 @@ class LiveState:
         return self.diagnostics.get(node, {}).get(key)
 
 
+def _updates(td3: Any, tdmpc: Any) -> Any:
+    """The learner's gradient updates whichever method it runs (None before it reports)."""
+    counts = [_number(x) for x in (td3, tdmpc) if _number(x) is not None]
+    return sum(counts) if counts else None
+
+
 def format_elapsed(seconds: float) -> str:
     seconds = max(0, int(seconds))
     return f"{seconds // 60:2d}:{seconds % 60:02d}"
@@ -132,7 +142,8 @@ def progress_line(elapsed_s: float, live: LiveState, width: int | None = None) -
             f" d {_fmt(v('planner', 'd'))}"
             f" | gaps {_fmt(v('executor', 'gaps'))}"
             f" | learner {_fmt(v('learner', 'real_transitions'))} tr"
-            f" {_fmt(v('learner', 'td3_updates'))} upd"
+            f" {_fmt(_updates(v('learner', 'td3_updates'), v('learner', 'tdmpc_updates')))}"
+            f" upd"
             f" ckpt v{_fmt(v('learner', 'checkpoint_version'), '.0f', '?')}"
             f" (planning v{_fmt(v('planner', 'checkpoint_version'), '.0f', '?')})")
     if width is not None and len(line) > width:
@@ -196,6 +207,7 @@ def summarize(final: Mapping[str, Mapping[str, Any]], rows: list[dict[str, Any]]
             "train_return_last": trains[-1] if trains else None,
             "real_transitions": get("learner", "real_transitions"),
             "td3_updates": get("learner", "td3_updates"),
+            "tdmpc_updates": get("learner", "tdmpc_updates"),
             "model_fits": get("learner", "model_fits"),
             "checkpoint_version": get("learner", "checkpoint_version"),
             "splits_behind": get("learner", "splits_behind"),
@@ -222,7 +234,8 @@ def summary_text(summary: Mapping[str, Any]) -> str:
         f"p99 {_fmt(summary['plan_latency_ms_p99'], '.1f')} ms, bridge jitter p99 "
         f"{_fmt(summary['jitter_ms_p99'], '.2f')} ms",
         f"learner: {_fmt(lr['real_transitions'])} transitions, {_fmt(lr['td3_updates'])} "
-        f"TD3 updates, {_fmt(lr['model_fits'])} model fits, checkpoint version "
+        f"TD3 updates, {_fmt(lr.get('tdmpc_updates'))} TD-MPC updates, "
+        f"{_fmt(lr['model_fits'])} model fits, checkpoint version "
         f"{_fmt(lr['checkpoint_version'])}, {_fmt(lr['splits_behind'])} splits not yet "
         f"learned at the stop (at most {_fmt(lr['splits_behind_max'])}); recorder wrote "
         f"{_fmt(summary['recorder']['written'])} messages, dropped "
@@ -261,9 +274,11 @@ def pick_domain_id(rng: random.Random) -> int:
 
 
 def node_params(output: Path, bag_name: str, planner_checkpoint: Path | None,
-                run_config: Path | None = None) -> dict[str, list[str]]:
-    """Per-node ``-p`` overrides: every path under ``output``, and the RunConfig YAML the
-    nodes that take one share (all but the recorder)."""
+                run_config: Path | None = None, algorithm: str | None = None
+                ) -> dict[str, list[str]]:
+    """Per-node ``-p`` overrides: every path under ``output``, the RunConfig YAML the
+    nodes that take one share (all but the recorder), and the planner's and learner's
+    ``algorithm`` (their parameter files name one, which a run_config does not override)."""
     bags, checkpoints = output / "bags", output / "checkpoints"
     params = {
         "recorder": [f"output:={bags}", f"bag_name:={bag_name}"],
@@ -278,6 +293,9 @@ def node_params(output: Path, bag_name: str, planner_checkpoint: Path | None,
     if run_config is not None:
         for node in ("bridge", "executor", "planner", "learner"):
             params[node].append(f"run_config:={run_config.resolve()}")
+    if algorithm is not None:
+        for node in ("planner", "learner"):
+            params[node].append(f"algorithm:={algorithm}")
     return params
 
 
@@ -315,8 +333,8 @@ def _line(monitor: launcher.Probe, live: LiveState, elapsed_s: float, width: int
         return progress_line(elapsed_s, live, width)
 
 
-def run_demo(output: Path, minutes: float, domain_id: int, run_config: Path | None = None
-             ) -> int:
+def run_demo(output: Path, minutes: float, domain_id: int, run_config: Path | None = None,
+             algorithm: str | None = None) -> int:
     output = output.resolve()
     log_dir = output / "logs"
     log_dir.mkdir(parents=True, exist_ok=True)
@@ -355,7 +373,7 @@ def run_demo(output: Path, minutes: float, domain_id: int, run_config: Path | No
     t_launch = time.monotonic()
     t_control: float | None = None
     try:
-        params = node_params(output, bag_name, planner_checkpoint, run_config)
+        params = node_params(output, bag_name, planner_checkpoint, run_config, algorithm)
         for node in NODES:   # before the monitor's threads exist: fork stays simple
             procs[node] = launcher.start_node(node, params[node], log_dir / f"{node}.log",
                                               env)
@@ -468,9 +486,16 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--run-config", type=_run_config, default=None,
                         help="a RunConfig YAML for the nodes (as config/train.yaml; e.g. "
                              "task.velocity_estimate: filter); default: the defaults")
+    parser.add_argument("--algorithm", choices=ALGORITHMS, default=None,
+                        help="the method the planner and learner run (default: the node "
+                             "files', rthcp); rtpets and rttdmpc take their CPU preset "
+                             "(config/<algorithm>_cpu.yaml) unless --run-config is given")
     args = parser.parse_args(argv)
+    run_config = args.run_config
+    if run_config is None and args.algorithm in CPU_PRESETS:
+        run_config = REPO / CPU_PRESETS[args.algorithm]
     domain_id = args.domain_id if args.domain_id is not None else pick_domain_id(random.Random())
-    return run_demo(args.output, args.minutes, domain_id, args.run_config)
+    return run_demo(args.output, args.minutes, domain_id, run_config, args.algorithm)
 
 
 if __name__ == "__main__":

@@ -27,7 +27,7 @@ from rthcp_ros import common
 
 SUMMARY = "learner: transitions from recorded bags -> model, TD3, imagination -> checkpoints."
 RUN_SECTIONS = ["algorithm", "seed", "torch_threads", "task", "physics", "model", "td3",
-                "schedule"]
+                "schedule", "pets", "tdmpc"]
 
 
 class LearnerNode(Node):

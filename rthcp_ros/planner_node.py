@@ -1,4 +1,5 @@
-"""planner: RT-HCP d-step MPC on the live joint states, one inference at a time.
+"""planner: d-step MPC on the live joint states (``algorithm``: RT-HCP, RT-PETS, RT-TDMPC;
+the TD3 baseline), one inference at a time.
 
 On every d-th accepted /furuta/joint_states message (or the first one after the previous
 inference finished, if it ran late) the callback hands the state to a worker thread and
@@ -43,9 +44,10 @@ from rthcp_core.messages import checkpoint_announcement_path, ns_to_stamp
 from rthcp_core.validation import InvalidInput
 from rthcp_ros import common
 
-SUMMARY = "planner: RT-HCP hybrid CEM d-step MPC (or TD3) on the joint states -> /rthcp/plan."
+SUMMARY = ("planner: d-step MPC on the joint states -> /rthcp/plan (RT-HCP, RT-PETS, RT-TDMPC; "
+           "TD3 acts on each state).")
 RUN_SECTIONS = ["algorithm", "seed", "delay_steps", "torch_threads", "task", "physics",
-                "model", "td3", "planner"]
+                "model", "td3", "planner", "pets", "tdmpc"]
 
 
 def plan_message(stamp_ns: int, points: Sequence[tuple[float, float]]) -> JointTrajectory:

@@ -287,6 +287,7 @@ class BagLearner:
         return {"real_transitions": s.real_transitions,
                 "observed_transitions": s.observed_transitions,
                 "imagined_transitions": s.imagined_transitions, "td3_updates": s.td3_updates,
+                "tdmpc_updates": s.tdmpc_updates, "updates_refused": s.refused_updates,
                 "model_fits": s.model_fits, "imagination_rounds": s.imagination_rounds,
                 "critic_loss": s.last_critic_loss, "actor_loss": s.last_actor_loss,
                 "model_loss": s.last_model_loss, "update_s": s.update_seconds,

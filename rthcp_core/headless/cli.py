@@ -14,10 +14,9 @@ import os
 import sys
 from pathlib import Path
 
-from rthcp_core.config import ConfigError, RunConfig, load_config
+from rthcp_core.config import ALGORITHMS, ConfigError, RunConfig, load_config
 from rthcp_core.headless.metrics import report_json
-from rthcp_core.storage.checkpoint import CheckpointError
-from rthcp_core.validation import InvalidInput
+from rthcp_core.validation import CheckpointError, InvalidInput
 
 
 def _run_config(args) -> RunConfig:
@@ -126,6 +125,71 @@ def cmd_emulator(args) -> int:
     return run_emulator(args) or 0
 
 
+def _inspection_failed(command: str, exc: Exception) -> int:
+    """A bad topic, type, field or bag: one line naming it, status 2 (no traceback)."""
+    print(f"rthcp {command}: {' '.join(str(exc).split())}", file=sys.stderr)
+    return 2
+
+
+def _rclpy_missing(command: str, exc: ImportError) -> int:
+    return _inspection_failed(command, RuntimeError(
+        f"needs rclpy ({exc}); `make venv` installs it (requirements.txt)"))
+
+
+def cmd_topic(args) -> int:
+    """`rthcp topic list | echo | hz | info` (rthcp_ros.inspect_topics): rclpy is imported
+    here, so the other commands never need it."""
+    command = f"topic {args.verb}"
+    try:
+        from rthcp_ros import inspect_topics as topics
+    except ImportError as exc:
+        return _rclpy_missing(command, exc)
+    try:
+        if args.verb == "list":
+            return topics.topic_list(domain_id=args.domain_id, show_types=args.show_types,
+                                     count_only=args.count_topics,
+                                     include_hidden=args.include_hidden_topics,
+                                     verbose=args.verbose_list, spin_time_s=args.spin_time)
+        if args.verb == "echo":
+            return topics.topic_echo(args.topic_name, args.message_type,
+                                     domain_id=args.domain_id, once=args.once,
+                                     field=args.field,
+                                     truncate_length=None if args.full_length
+                                     else args.truncate_length, timeout_s=args.timeout)
+        if args.verb == "hz":
+            return topics.topic_hz(args.topic_name, domain_id=args.domain_id,
+                                   window=args.window, timeout_s=args.timeout)
+        return topics.topic_info(args.topic_name, domain_id=args.domain_id,
+                                 verbose=args.verbose_info, timeout_s=args.timeout)
+    except (topics.TopicError, InvalidInput) as exc:
+        return _inspection_failed(command, exc)
+
+
+def cmd_bag_info(args) -> int:
+    from rthcp_core.storage.bag_info import bag_info, format_bag_info
+    from rthcp_core.storage.bag_reader import BagError
+    try:
+        print(format_bag_info(bag_info(args.bag)))
+    except BagError as exc:
+        return _inspection_failed("bag info", exc)
+    return 0
+
+
+def cmd_bag_play(args) -> int:
+    from rthcp_core.storage.bag_reader import BagError
+    try:
+        from rthcp_ros import bag_play
+        from rthcp_ros.inspect_topics import TopicError
+    except ImportError as exc:
+        return _rclpy_missing("bag play", exc)
+    try:
+        return bag_play.play(args.bag, rate=args.rate, topics=args.topics, loop=args.loop,
+                             start_offset_s=args.start_offset, domain_id=args.domain_id,
+                             delay_s=args.delay, wait_for_subscribers=args.wait_for_subscribers)
+    except (BagError, TopicError, InvalidInput) as exc:
+        return _inspection_failed("bag play", exc)
+
+
 def _count(text: str) -> int:
     """An argparse type: an integer of at least 1 (episodes, plans, horizons)."""
     try:
@@ -142,6 +206,82 @@ def _common(p: argparse.ArgumentParser) -> None:
     p.add_argument("--seed", type=int, help="RunConfig.seed (default: the config's, 0)")
 
 
+def _domain(p: argparse.ArgumentParser) -> None:
+    p.add_argument("--domain-id", type=int, metavar="N",
+                   help="ROS domain (default: ROS_DOMAIN_ID, else 0)")
+
+
+def _topic_timeout(p: argparse.ArgumentParser) -> None:
+    p.add_argument("--timeout", type=float, default=10.0, metavar="S",
+                   help="seconds to wait for the topic to appear (0 = as long as it takes; "
+                        "default 10)")
+
+
+def _add_inspection_parsers(sub) -> None:
+    """`rthcp topic ...` and `rthcp bag ...`: the ros2 topic / ros2 bag verbs experiments
+    need, with their arguments, for an install without the ros2 command."""
+    p = sub.add_parser("topic", help="list, echo, hz, info of a live graph's topics "
+                                     "(like ros2 topic)")
+    verbs = p.add_subparsers(dest="verb", required=True)
+    v = verbs.add_parser("list", help="the topics (name [type] with -t)")
+    v.add_argument("-t", "--show-types", action="store_true", help="each topic's type")
+    v.add_argument("-c", "--count-topics", action="store_true", help="only their number")
+    v.add_argument("-v", "--verbose", dest="verbose_list", action="store_true",
+                   help="published and subscribed topics with their endpoint counts")
+    v.add_argument("--include-hidden-topics", action="store_true",
+                   help="also names with a part starting with _")
+    v.add_argument("--spin-time", type=float, default=1.0, metavar="S",
+                   help="seconds of discovery before listing (default 1)")
+    _domain(v)
+    v = verbs.add_parser("echo", help="print its messages as YAML, --- between them")
+    v.add_argument("topic_name")
+    v.add_argument("message_type", nargs="?",
+                   help="e.g. sensor_msgs/msg/JointState (default: the graph's)")
+    v.add_argument("--once", action="store_true", help="the first message only, then exit")
+    v.add_argument("--field", metavar="FIELD",
+                   help="only this field of each message, e.g. header.stamp")
+    v.add_argument("-l", "--truncate-length", type=_count, default=128, metavar="N",
+                   help="cut strings and arrays longer than N (default 128)")
+    v.add_argument("-f", "--full-length", action="store_true", help="cut nothing")
+    _topic_timeout(v)
+    _domain(v)
+    v = verbs.add_parser("hz", help="its receive rate, each second")
+    v.add_argument("topic_name")
+    v.add_argument("-w", "--window", type=_count, default=10000, metavar="N",
+                   help="intervals the statistics cover (default 10000)")
+    _topic_timeout(v)
+    _domain(v)
+    v = verbs.add_parser("info", help="its type, publishers and subscribers")
+    v.add_argument("topic_name")
+    v.add_argument("-v", "--verbose", dest="verbose_info", action="store_true",
+                   help="each endpoint: node, GID, QoS")
+    _topic_timeout(v)
+    _domain(v)
+    for v in verbs.choices.values():
+        v.set_defaults(func=cmd_topic)
+
+    p = sub.add_parser("bag", help="bag info and play (like ros2 bag)")
+    verbs = p.add_subparsers(dest="verb", required=True)
+    v = verbs.add_parser("info", help="what a bag holds (no ROS needed)")
+    v.add_argument("bag", help="a bag directory, its metadata.yaml or an .mcap file")
+    v.set_defaults(func=cmd_bag_info)
+    v = verbs.add_parser("play", help="publish a bag's messages with their recorded timing "
+                                      "and QoS")
+    v.add_argument("bag", help="a bag directory or an .mcap file")
+    v.add_argument("-r", "--rate", type=float, default=1.0,
+                   help="speed factor (default 1: as recorded)")
+    v.add_argument("--topics", nargs="+", metavar="T", help="only these topics")
+    v.add_argument("-l", "--loop", action="store_true", help="start over until Ctrl-C")
+    v.add_argument("--start-offset", type=float, default=0.0, metavar="S",
+                   help="skip the first S seconds of the bag")
+    v.add_argument("-d", "--delay", type=float, default=0.0, metavar="S",
+                   help="seconds to wait before the first message")
+    v.add_argument("--wait-for-subscribers", type=int, default=0, metavar="N",
+                   help="hold the first message until every played topic has N subscribers")
+    _domain(v)
+    v.set_defaults(func=cmd_bag_play)
+
+
 def build_parser() -> argparse.ArgumentParser:
     parser = argparse.ArgumentParser(prog="rthcp", description=__doc__.splitlines()[0])
     parser.add_argument("-v", "--verbose", action="store_true", help="log at INFO level")
@@ -149,7 +289,7 @@ def build_parser() -> argparse.ArgumentParser:
 
     p = sub.add_parser("train", help="learn the swing-up on the twin")
     _common(p)
-    p.add_argument("--algorithm", choices=["rthcp", "td3"])
+    p.add_argument("--algorithm", choices=list(ALGORITHMS))
     p.add_argument("--steps", type=int, help="environment steps (schedule.total_steps)")
     p.add_argument("--delay", type=int, help="d = H_e; 0 = calibrate from measured T_i")
     p.add_argument("--jitter", action="store_true",
@@ -227,6 +367,7 @@ def build_parser() -> argparse.ArgumentParser:
     except ImportError:  # pragma: no cover - emulator module missing
         pass
     p.set_defaults(func=cmd_emulator)
+    _add_inspection_parsers(sub)
     return parser
 
 

@@ -32,7 +32,7 @@ from typing import Any
 import numpy as np
 import torch
 
-from rthcp_core.validation import InvalidInput
+from rthcp_core.validation import CheckpointError, InvalidInput
 
 logger = logging.getLogger(__name__)
 
@@ -40,10 +40,6 @@ FORMAT_NAME = "rthcp-checkpoint"
 FORMAT_VERSION = 1
 _MARK = "__rthcp__"  # key of the marker dicts that stand for numpy values
 _NAME_PATTERN = re.compile(r"checkpoint_(\d{8,})\.pt")
-
-
-class CheckpointError(Exception):
-    """A checkpoint file that is missing, truncated, corrupt, foreign or of another version."""
 
 
 # -- encoding: payload <-> tree of plain containers and tensors -------------------------
