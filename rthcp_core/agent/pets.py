@@ -42,7 +42,8 @@ from torch import Tensor, nn
 from torch.nn import functional as F
 
 from rthcp_core.agent.model import STATE_DIM, FitDiverged
-from rthcp_core.agent.planner import DIVERGED_RETURN, PlanResult, _checked, shifted_mean
+from rthcp_core.agent.planner import (DIVERGED_RETURN, PlanResult, _checked, shifted_mean,
+                                      torch_threads, warm_start_shift)
 from rthcp_core.agent.schedule import LearnerCore, require_network_entries
 from rthcp_core.config import PETSConfig, RunConfig, TaskConfig
 from rthcp_core.storage.checkpoint import require_finite_tensors
@@ -641,20 +642,10 @@ class PETSPlanner:
         ``step`` and ``explore`` are the planners' common arguments and change nothing
         here: PETS explores through its CEM sampling alone, in every episode alike.
         """
-        shift = None
-        if start_tick is not None and self._previous_start_tick is not None:
-            shift = max(int(start_tick) - self._previous_start_tick, 1)
-        threads = torch.get_num_threads()
-        if threads != self.cfg.threads:
-            torch.set_num_threads(self.cfg.threads)
-        try:
-            with torch.inference_mode():
-                result = plan(state, pending_actions, self.model, self.cfg, self.task,
-                              self.generator, warm_start_mean=self._previous_mean,
-                              shift=shift)
-        finally:
-            if threads != self.cfg.threads:
-                torch.set_num_threads(threads)
+        shift = warm_start_shift(start_tick, self._previous_start_tick)
+        with torch_threads(self.cfg.threads), torch.inference_mode():
+            result = plan(state, pending_actions, self.model, self.cfg, self.task,
+                          self.generator, warm_start_mean=self._previous_mean, shift=shift)
         self._previous_mean = result.mean
         self._previous_start_tick = None if start_tick is None else int(start_tick)
         return result

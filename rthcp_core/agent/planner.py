@@ -43,7 +43,7 @@ import contextlib
 import logging
 import math
 from dataclasses import dataclass
-from typing import Any, Callable, Protocol
+from typing import Any, Callable, Iterator, Protocol
 
 import numpy as np
 import torch
@@ -170,6 +170,28 @@ def predict_start_state(state: torch.Tensor, pending_actions: torch.Tensor,
     for i in range(pending_actions.shape[0]):
         s = model.step(s, pending_actions[i:i + 1], 0)
     return s.reshape(4)
+
+
+@contextlib.contextmanager
+def torch_threads(threads: int) -> Iterator[None]:
+    """torch's intra-op threads set to ``threads`` for the block, as they were after it: a
+    planner plans with its own thread count whatever the caller runs with."""
+    before = torch.get_num_threads()
+    if before != threads:
+        torch.set_num_threads(threads)
+    try:
+        yield
+    finally:
+        if before != threads:
+            torch.set_num_threads(before)
+
+
+def warm_start_shift(start_tick: int | None, previous_start_tick: int | None) -> int | None:
+    """Ticks between the previous plan's first tick and this one's (None: unknown, a
+    planner then shifts by d): after a late plan consecutive plans start more than d apart."""
+    if start_tick is None or previous_start_tick is None:
+        return None
+    return max(int(start_tick) - previous_start_tick, 1)
 
 
 def shifted_mean(previous_mean: Any, shift: int, horizon: int) -> torch.Tensor:
@@ -379,17 +401,9 @@ class HybridPlanner:
         ``start_tick`` (k + d) aligns the warm start with the previous plan's: after a late
         plan consecutive plans start more than d ticks apart. Without it the shift is d.
         """
-        shift = None
-        if start_tick is not None and self._previous_start_tick is not None:
-            shift = max(int(start_tick) - self._previous_start_tick, 1)
-        threads = torch.get_num_threads()
-        if threads != self.cfg.threads:
-            torch.set_num_threads(self.cfg.threads)
-        try:
-            result = self._plan(state, pending_actions, shift)
-        finally:
-            if threads != self.cfg.threads:
-                torch.set_num_threads(threads)
+        with torch_threads(self.cfg.threads):
+            result = self._plan(state, pending_actions,
+                                warm_start_shift(start_tick, self._previous_start_tick))
         self._previous_mean = result.mean
         self._previous_start_tick = None if start_tick is None else int(start_tick)
         return result

@@ -42,7 +42,8 @@ import numpy as np
 import torch
 from torch import Tensor, nn
 
-from rthcp_core.agent.planner import shifted_mean
+from rthcp_core.agent.planner import shifted_mean, warm_start_shift
+from rthcp_core.agent.replay import ReplayBuffer
 from rthcp_core.agent.schedule import LearnerCore, require_network_entries
 from rthcp_core.config import RunConfig, TDMPCConfig
 from rthcp_core.storage.checkpoint import require_finite_tensors
@@ -174,11 +175,11 @@ def decision_floor_flops(cfg: TDMPCConfig, pending_steps: int = 0,
 
 # --------------------------------------------------------------------------- replay
 
-class SequenceReplay:
-    """Ring buffer of transitions that samples subsequences of ``horizon`` transitions.
+class SequenceReplay(ReplayBuffer):
+    """``replay.ReplayBuffer``'s storage, sampled as subsequences of ``horizon`` transitions.
 
-    ``agent/replay.py`` stores the same fields but samples single transitions; a TD-MPC
-    update needs consecutive ones, and knowing where an episode ends. Transitions of an
+    The replay buffer samples single transitions; a TD-MPC update needs consecutive ones,
+    and knowing where an episode ends. Transitions of an
     episode must be added in order. A subsequence starts at a uniformly drawn transition
     and is cut where its episode ends (a terminal transition, a different episode id next,
     or the newest transition): the steps after the cut get ``mask`` 0 and repeat the last
@@ -188,24 +189,11 @@ class SequenceReplay:
     """
 
     def __init__(self, capacity: int, horizon: int, state_dim: int = STATE_DIM) -> None:
-        for name, value in (("capacity", capacity), ("horizon", horizon),
-                            ("state_dim", state_dim)):
-            if isinstance(value, bool) or not isinstance(value, (int, np.integer)) \
-                    or value <= 0:
-                raise InvalidInput(f"{name} = {value!r}: must be a positive integer")
-        self.capacity, self.horizon, self.state_dim = int(capacity), int(horizon), \
-            int(state_dim)
-        self._state = np.zeros((self.capacity, self.state_dim))
-        self._action = np.zeros(self.capacity)
-        self._reward = np.zeros(self.capacity)
-        self._next_state = np.zeros((self.capacity, self.state_dim))
-        self._terminated = np.zeros(self.capacity, dtype=bool)
-        self._episode_id = np.zeros(self.capacity, dtype=np.int64)
-        self._next = 0
-        self._size = 0
-
-    def __len__(self) -> int:
-        return self._size
+        if isinstance(horizon, bool) or not isinstance(horizon, (int, np.integer)) \
+                or horizon <= 0:
+            raise InvalidInput(f"horizon = {horizon!r}: must be a positive integer")
+        super().__init__(capacity, state_dim)
+        self.horizon = int(horizon)
 
     def add(self, state: Any, action: float, reward: float, next_state: Any,
             terminated: bool, episode_id: int) -> None:
@@ -612,9 +600,7 @@ class TDMPCPlanner:
         ``HybridPlanner.plan``; ``step`` is the training step (None: evaluation, the final
         std floor), ``explore`` whether this is a training episode.
         """
-        shift = None
-        if start_tick is not None and self._previous_start_tick is not None:
-            shift = max(int(start_tick) - self._previous_start_tick, 1)
+        shift = warm_start_shift(start_tick, self._previous_start_tick)
         with torch.inference_mode():
             if explore and step is not None and step < self.cfg.seed_steps:
                 result = self._random_plan(state, pending_actions)
@@ -643,32 +629,25 @@ class TDMPCPlanner:
 class TDMPCLearner(LearnerCore):
     """RT-TDMPC learning: once ``tdmpc.seed_steps`` transitions were taken (uniform random
     actions, the planner's seed phase), ``schedule.updates_per_step`` TD-MPC updates after
-    every environment step on subsequences of D_real. The subsequences come from a
-    ``SequenceReplay`` kept beside D_real (rebuilt from it on a resume). An update that goes
-    non-finite is refused with every weight as it was (counted, logged)."""
+    every environment step on subsequences of D_real (a ``SequenceReplay``). An update that
+    goes non-finite is refused with every weight as it was (counted, logged)."""
 
     FORMAT = "rthcp-tdmpc-1"
 
     def __init__(self, config: RunConfig, capacity: int | None = None):
         super().__init__(config, capacity)
         self.agent = TDMPCAgent(config.tdmpc, config.seed)
-        self.sequences = SequenceReplay(self.capacity, config.tdmpc.horizon)
-
-    def observe(self, state, action: float, reward: float, next_state, terminated: bool,
-                episode_id: int) -> None:
-        super().observe(state, action, reward, next_state, terminated, episode_id)
-        self.sequences.add(state, action, reward, next_state, bool(terminated),
-                           int(episode_id))
+        self.real = SequenceReplay(self.capacity, config.tdmpc.horizon)
 
     def after_step(self, step: int) -> int:
         cfg = self.config.tdmpc
-        if step < cfg.seed_steps or len(self.sequences) < cfg.batch_size:
+        if step < cfg.seed_steps or len(self.real) < cfg.batch_size:
             return 0
         t0 = time.perf_counter()
         done = 0
         for _ in range(self.config.schedule.updates_per_step):
             try:
-                losses = self.agent.update(self.sequences.sample(cfg.batch_size, self.rng))
+                losses = self.agent.update(self.real.sample(cfg.batch_size, self.rng))
             except InvalidInput as err:
                 self.stats.refused_updates += 1
                 log.warning("TD-MPC update refused (%d so far), weights kept: %s",
@@ -695,10 +674,9 @@ class TDMPCLearner(LearnerCore):
 
     def load_payload(self, payload: dict, with_replay: bool = True) -> dict:
         meta = super().load_payload(payload, with_replay)
-        self.sequences = SequenceReplay(self.capacity, self.config.tdmpc.horizon)
-        data = self.real.arrays()
-        for i in range(len(self.real)):
-            self.sequences.add(data["state"][i], float(data["action"][i]),
-                               float(data["reward"][i]), data["next_state"][i],
-                               bool(data["terminated"][i]), int(data["episode_id"][i]))
+        if not isinstance(self.real, SequenceReplay):    # restored as a plain buffer
+            data = self.real.arrays()
+            self.real = SequenceReplay(self.real.capacity, self.config.tdmpc.horizon)
+            self.real.add_batch(data["state"], data["action"], data["reward"],
+                                data["next_state"], data["terminated"], data["episode_id"])
         return meta

@@ -26,7 +26,7 @@ import numpy as np
 
 from rthcp_core.agent.controllers import make_controller
 from rthcp_core.agent.methods import fresh_networks
-from rthcp_core.config import ConfigError, RunConfig
+from rthcp_core.config import HORIZON_FIELDS, ConfigError, RunConfig
 from rthcp_core.graph.diagnostics import Rolling
 from rthcp_core.graph.node_params import PlannerParams
 from rthcp_core.graph.planner_logic import DecisionJob, PlannerLogic, networks_from_payload
@@ -90,7 +90,8 @@ def choose_delay(run: RunConfig, controller: Any, plans: int, margin: float, log
                     f"{format_table([row])}")
         return row
 
-    d, _ = calibrated_delay(measure, horizon, period_s, margin, pause_s=pause_s)
+    d, _ = calibrated_delay(measure, horizon, period_s, margin, pause_s=pause_s,
+                            horizon_name=HORIZON_FIELDS[run.algorithm])
     logger.info(f"-> d = H_e,min({margin} x T_i p99) = {d} ({d * period_s * 1e3:.0f} ms)")
     return d
 

@@ -164,14 +164,16 @@ def measure_inference_time(planner: HybridPlanner | PlannerFactory,
 
 
 def calibrated_delay(measure: Callable[[], dict[str, Any]], horizon: float, period_s: float,
-                     margin: float = 1.0, attempts: int = 3, pause_s: float = 0.0
+                     margin: float = 1.0, attempts: int = 3, pause_s: float = 0.0,
+                     horizon_name: str = "planner.horizon"
                      ) -> tuple[int, list[dict[str, Any]]]:
     """d = H_e,min(margin x T_i p99) from ``measure()`` (one Table I row), and the rows measured.
 
     A calibration takes few plans (tens), so one stall of the machine sets its p99 on its own.
     A d the plan horizon cannot cover is therefore measured again, ``pause_s`` later (other
     processes starting at the same time), up to ``attempts`` times, and the smallest d is
-    kept; only if every attempt needs d > horizon is it refused.
+    kept; only if every attempt needs d > horizon is it refused, naming ``horizon_name``
+    (the config field that holds the method's H^p).
     """
     if attempts < 1:
         raise InvalidInput(f"attempts = {attempts!r}: must be >= 1")
@@ -187,7 +189,7 @@ def calibrated_delay(measure: Callable[[], dict[str, Any]], horizon: float, peri
         if best <= horizon:
             return best, rows
     p99s = ", ".join(f"{row['p99_ms']:.1f}" for row in rows)
-    raise ConfigError(f"planner.horizon = {horizon}: below the calibrated d = {best} in all "
+    raise ConfigError(f"{horizon_name} = {horizon}: below the calibrated d = {best} in all "
                       f"{attempts} calibrations (T_i p99 {p99s} ms): a plan could not cover "
                       "the time until the next one")
 

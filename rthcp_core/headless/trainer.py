@@ -24,7 +24,7 @@ import yaml
 from rthcp_core.agent.controllers import make_controller
 from rthcp_core.agent.methods import make_learner, snapshot_networks
 from rthcp_core.agent.schedule import LearnerCore, config_differences
-from rthcp_core.config import ConfigError, RunConfig, from_dict, to_dict
+from rthcp_core.config import HORIZON_FIELDS, ConfigError, RunConfig, from_dict, to_dict
 from rthcp_core.headless.calibrate import calibrated_delay, decision_times
 from rthcp_core.headless.evaluation import (BackgroundEvaluations, EvaluationJob, evaluate_beside,
                                             make_evaluations, play_episodes)
@@ -89,7 +89,9 @@ def build_agent(config: RunConfig, learner: LearnerCore | None = None) -> Agent:
             return {"p99_ms": float(np.percentile(times, 99)) * 1e3}
         # the same rule as the planner node: re-measured if one stall sets d past H^p
         # (TD3's "plan" is one action)
-        delay, _ = calibrated_delay(measure, config.plan_horizon, config.task.period_s)
+        delay, _ = calibrated_delay(measure, config.plan_horizon, config.task.period_s,
+                                    horizon_name=HORIZON_FIELDS.get(config.algorithm,
+                                                                    "the TD3 action"))
         if delay != pending_steps:
             controller.warmup(delay)   # compiled for this d now, not inside the first episode
     return Agent(learner, controller, planner, delay, times, step_ref)

@@ -127,7 +127,24 @@ def test_a_resumed_tdmpc_learner_samples_the_same_subsequences():
             state = nxt
     restored = make_learner(config)
     restored.load_payload(learner.checkpoint_payload(120, 3))
-    first = learner.sequences.sample(16, np.random.default_rng(5))
-    second = restored.sequences.sample(16, np.random.default_rng(5))
+    assert type(restored.real) is type(learner.real) and len(restored.real) == 120
+    first = learner.real.sample(16, np.random.default_rng(5))
+    second = restored.real.sample(16, np.random.default_rng(5))
     for key in first:
         torch.testing.assert_close(first[key], second[key], msg=key)
+
+
+def test_calibration_refuses_a_d_past_the_methods_own_horizon():
+    import logging
+
+    from rthcp_core.graph.planner_worker import choose_delay
+
+    def slow(controller, **kwargs):                 # T_i 0.5 s: d = 26 at 50 Hz
+        return [0.5] * 20
+
+    with pytest.raises(ConfigError, match=r"pets.horizon = 5: below the calibrated d = 26"):
+        choose_delay(tiny("rtpets", delay_steps=0), None, 20, 1.0, logging.getLogger("t"),
+                     slow, pause_s=0.0)
+    with pytest.raises(ConfigError, match=r"tdmpc.horizon = 5: below the calibrated d"):
+        choose_delay(tiny("rttdmpc", delay_steps=0), None, 20, 1.0, logging.getLogger("t"),
+                     slow, pause_s=0.0)

@@ -1,7 +1,7 @@
 """The bridge with ``backend: serial`` as a real process, against the firmware emulator on a
 pty (in this process, so the test can see the emulated amplifier and inject faults).
 
-One run covers the issue's list: joint states stamped with the device's clock, one per
+One run covers what the serial bridge promises: joint states stamped with the device's clock, one per
 device tick; commands applied by the device; /diagnostics reporting sequence gaps and an
 unplug; 0 V commanded when the node shuts down. The assertions are on sequence numbers,
 counters and voltages, never on how fast anything was.
