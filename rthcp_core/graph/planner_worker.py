@@ -173,9 +173,18 @@ class PlannerWorker:
 
     def warm_up(self, plans: int = 10) -> None:
         """Throw-away decisions before the node subscribes: torch's first calls are several
-        times slower, and a slow first plan on the live graph would be a gap."""
+        times slower, and a slow first plan on the live graph would be a gap. Logged before
+        and after: with torch.compile the first plan at a new d compiles it, which takes a
+        minute or more on a small CPU while the executor plays 0 V."""
+        compiles = self.run.algorithm == "rthcp" and self.run.planner.torch_compile
+        self.log.info(f"warming up at d = {self.delay_steps}: {plans} throw-away plans"
+                      + (" (the first compiles the plan for this d unless it is cached: "
+                         "about a minute on a 2-core CPU)" if compiles else ""))
+        t0 = time.perf_counter()
         for _ in range(plans):
             self.controller.warmup(self.delay_steps)
+        self.log.info(f"warm-up done in {time.perf_counter() - t0:.1f} s: planning at "
+                      f"d = {self.delay_steps}")
 
     # ---------------------------------------------------------------- inputs
 

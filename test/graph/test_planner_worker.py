@@ -369,6 +369,12 @@ def test_a_calibrated_worker_warms_up_and_plans_with_the_measured_d(harness):
     times, _ = _times([0.045] * 20)                              # 1.5 x 45 ms -> d = 4
     h = harness(_run(), PlannerParams(calibration_plans=20), times=times)
     assert h.worker.delay_steps == 4 and h.controller.warmups == [4] * 10
+    # a compiling warm-up can take minutes: it says so before it starts, and when it ends
+    warm = [text for level, text in h.logs if text.startswith("warming up")]
+    assert warm == ["warming up at d = 4: 10 throw-away plans (the first compiles the plan "
+                    "for this d unless it is cached: about a minute on a 2-core CPU)"]
+    assert h.logs[-1][1].startswith("warm-up done in ") and \
+        h.logs[-1][1].endswith(" s: planning at d = 4")
     h.worker.start()
     h.worker.on_state(T0, np.zeros(4))
     h.wait_plans(1)
