@@ -13,6 +13,7 @@ the headless runner does (rthcp_core.graph.executor_logic.ExecutorLogic).
 from __future__ import annotations
 
 import json
+import os
 import sys
 
 from rclpy.duration import Duration
@@ -23,7 +24,7 @@ from trajectory_msgs.msg import JointTrajectory
 
 from rthcp_core.config import ConfigError
 from rthcp_core.graph.diagnostics import Rolling
-from rthcp_core.graph.executor_logic import ExecutorLogic
+from rthcp_core.graph.executor_logic import NO_PLAN_WARNING_S, ExecutorLogic
 from rthcp_core.graph.node_params import ExecutorParams
 from rthcp_core.messages import stamp_to_ns
 from rthcp_core.validation import InvalidInput
@@ -75,6 +76,12 @@ class ExecutorNode(Node):
         self._msg.data = [voltage_v]
         self.command_pub.publish(self._msg)
         self.state_age_ms.add((common.now_ns(self) - sample.stamp_ns) * 1e-6)
+        if self.logic.waiting_too_long():
+            self.get_logger().warning(
+                f"no plan on {common.PLAN} in {NO_PLAN_WARNING_S:.0f} s since the first joint "
+                f"state: playing {voltage_v} V; is a planner running on ROS_DOMAIN_ID "
+                f"{os.environ.get('ROS_DOMAIN_ID', '0')} (it may still be calibrating or "
+                "compiling)?")
         if self.logic.consecutive_gaps == 1:
             self.get_logger().warning(f"gap at tick {self.logic.tick}: no planned action, "
                                       f"sending {voltage_v} V", throttle_duration_sec=1.0)

@@ -11,6 +11,10 @@ from rthcp_core.messages import check_plan
 from rthcp_core.validation import InvalidInput
 
 
+#: fallback played this long from the first joint state with no plan received: say so once
+NO_PLAN_WARNING_S = 5.0
+
+
 class ExecutorLogic:
     """The executor node without ROS: states tick an ActionBuffer, plans fill it.
 
@@ -49,6 +53,9 @@ class ExecutorLogic:
         self.refused_plans = 0
         self.unmatched_plans = 0       # stamp of no recent state
         self.clamped_efforts = 0
+        self.plans_received = 0
+        self._first_tick: int | None = None
+        self._warned_no_plan = False
 
     def on_state(self, stamp_ns: int) -> tuple[float, bool]:
         """(voltage for this tick, whether a plan supplied it); never waits."""
@@ -58,6 +65,8 @@ class ExecutorLogic:
         action, from_plan = self.buffer.pop(tick)
         self.tick = tick
         self.states += 1
+        if self._first_tick is None:
+            self._first_tick = tick
         if self._early:
             self._file_early(stamp_ns, tick)
         if from_plan:
@@ -69,12 +78,24 @@ class ExecutorLogic:
             self.max_consecutive_gaps = max(self.max_consecutive_gaps, self._consecutive)
         return action * self.max_voltage_v, from_plan
 
+    def waiting_too_long(self) -> bool:
+        """True once, the first time NO_PLAN_WARNING_S have passed since the first joint
+        state and no plan came at all (a planner not running, compiling, or on another
+        ROS domain): the node warns then instead of playing 0 V in silence."""
+        if self._warned_no_plan or self.plans_received or self._first_tick is None:
+            return False
+        if (self.tick - self._first_tick) * self.period_s < NO_PLAN_WARNING_S:
+            return False
+        self._warned_no_plan = True
+        return True
+
     def on_plan(self, stamp_ns: int, times_from_start_s: Sequence[float],
                 efforts: Sequence[Sequence[float]]):
         """Check and buffer a plan; returns the buffer's SubmitResult, None when the plan
         came before the state it was planned from (held for it, ``early_plans``), or raises
         InvalidInput (counted in ``refused_plans`` / ``unmatched_plans``) when it cannot be
         used."""
+        self.plans_received += 1
         try:
             plan = check_plan(times_from_start_s, efforts, self.period_s, self.max_voltage_v,
                               self.out_of_bounds)

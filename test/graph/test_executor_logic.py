@@ -4,7 +4,7 @@ from __future__ import annotations
 
 import pytest
 
-from rthcp_core.graph.executor_logic import ExecutorLogic
+from rthcp_core.graph.executor_logic import NO_PLAN_WARNING_S, ExecutorLogic
 from rthcp_core.graph.planner_logic import PlannerLogic
 from rthcp_core.messages import EpisodeEvent, plan_points
 from rthcp_core.validation import InvalidInput
@@ -268,3 +268,19 @@ def test_homing_states_still_queued_behind_a_start_record_are_not_in_the_episode
     assert [tick for tick, _ in graph.decisions if tick >= 20] == [62, 64, 66, 68]
     assert [graph.played[62 + j] for j in range(d)] == [(0.0, False)] * d
     assert graph.played[62 + d] == (pytest.approx(0.062), True)
+
+
+def test_it_says_once_when_no_plan_came_for_five_seconds_of_states():
+    silent = ExecutorLogic(DT, 4.0)
+    warned = []
+    for k in range(400):                                   # 8 s of states, no plan
+        silent.on_state(T0 + k * DT_NS)
+        if silent.waiting_too_long():
+            warned.append(k)
+    assert warned == [int(NO_PLAN_WARNING_S / DT)]         # once, 5 s after the first state
+    served = ExecutorLogic(DT, 4.0)
+    served.on_state(T0)
+    served.on_plan(T0, [0.02], [[1.0]])
+    for k in range(1, 400):
+        served.on_state(T0 + k * DT_NS)
+        assert not served.waiting_too_long()
