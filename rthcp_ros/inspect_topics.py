@@ -498,17 +498,33 @@ def topic_info(topic: str, *, domain_id: int | None = None, verbose: bool = Fals
     domain_id = resolve_domain_id(domain_id)
     try:
         with RosSession("topic_info", domain_id) as session:
-            if not session.wait_for(lambda: topic in session.topic_types(), timeout_s):
-                raise TopicError(f"topic {topic!r} not found after {timeout_s:g} s (rthcp "
-                                 "topic list shows the topics)")
-            session.spin_for(INFO_SETTLE_S)
-            types = session.topic_types().get(topic, [])
             node = session.node
             own = node.get_name()
-            publishers = [p for p in node.get_publishers_info_by_topic(topic)
-                          if p.node_name != own]
-            subscribers = [s for s in node.get_subscriptions_info_by_topic(topic)
-                           if s.node_name != own]
+
+            def endpoints() -> tuple[list, list, list]:
+                return (session.topic_types().get(topic, []),
+                        [p for p in node.get_publishers_info_by_topic(topic)
+                         if p.node_name != own],
+                        [s for s in node.get_subscriptions_info_by_topic(topic)
+                         if s.node_name != own])
+
+            def known() -> bool:
+                types, publishers, subscribers = endpoints()
+                return bool(types) and bool(publishers or subscribers)
+
+            # discovery brings the name before every endpoint (and a process leaving the
+            # graph takes its endpoints first): a topic counts once a type and an endpoint
+            # of another node are seen, again after the settle time
+            found = False
+            deadline = time.monotonic() + timeout_s
+            while not found:
+                left_s = max(0.0, deadline - time.monotonic())
+                if not session.wait_for(known, left_s if left_s > 0 else 1e-3):
+                    raise TopicError(f"topic {topic!r} not found after {timeout_s:g} s "
+                                     "(rthcp topic list shows the topics)")
+                session.spin_for(INFO_SETTLE_S)
+                found = known() or time.monotonic() >= deadline
+            types, publishers, subscribers = endpoints()
             if not verbose:
                 lines = [f"Type: {'; '.join(types)}", f"Publisher count: {len(publishers)}",
                          f"Subscription count: {len(subscribers)}"]
