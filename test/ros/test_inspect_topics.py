@@ -146,8 +146,10 @@ COMMANDS = {"list": ("topic", "list", "-t", "--spin-time", "2"),
             "echo": ("topic", "echo", "/furuta/joint_states", "--once"),
             "field": ("topic", "echo", "furuta/joint_states", "--once", "--field",
                       "header.stamp"),
-            "info": ("topic", "info", "/furuta/joint_states"),
-            "info -v": ("topic", "info", "/furuta/joint_states", "-v")}
+            # the bridge's endpoints can take seconds to be discovered by five processes
+            # starting at once on two cores: info waits for one, up to its timeout
+            "info": ("topic", "info", "/furuta/joint_states", "--timeout", "30"),
+            "info -v": ("topic", "info", "/furuta/joint_states", "-v", "--timeout", "30")}
 
 
 @pytest.fixture(scope="module")
