@@ -320,11 +320,36 @@ def run_node(prog: str, summary: str, params_cls: type, run_sections: Sequence[s
             close = getattr(node, "close", None)
             if close is not None:
                 close()
+        _leave_the_graph(prog, node, status)
+    return status
+
+
+#: how long a stopped node may take to leave the middleware before it exits regardless
+TEARDOWN_TIMEOUT_S = 10.0
+
+
+def _leave_the_graph(prog: str, node: Node | None, status: int) -> None:
+    """Flush, destroy the node and shut rclpy down, in a thread given TEARDOWN_TIMEOUT_S.
+
+    Everything the node owns is already closed (``close()``: the motor at 0 V, the bag
+    closed, the final checkpoint, the SUMMARY line); a middleware that does not come back
+    from its teardown (a peer killed mid-handshake) must not keep the process alive until
+    its supervisor kills it, so the process then exits with ``status`` at once.
+    """
+    def teardown() -> None:
+        if node is not None:
             flush_publishers(node)
             node.destroy_node()
         if rclpy.ok():
             rclpy.try_shutdown()
-    return status
+
+    thread = threading.Thread(target=teardown, name="teardown", daemon=True)
+    thread.start()
+    thread.join(TEARDOWN_TIMEOUT_S)
+    if thread.is_alive():
+        print(f"{prog}: the middleware did not shut down within {TEARDOWN_TIMEOUT_S:.0f} s; "
+              "exiting without it", file=sys.stderr, flush=True)
+        os._exit(status)
 
 
 #: how long a stopping node waits for its last messages to be acknowledged
