@@ -278,8 +278,9 @@ def test_any_error_while_loading_keeps_the_old_weights_and_the_loader_alive(harn
     h.worker.version = 3
     assert h.worker.load("ckpt.pt") is False                     # returns, does not raise
     assert h.worker.swap_failures == 1 and h.worker._staged is None
-    assert h.logs[1:] == [("warning", "checkpoint ckpt.pt not loaded, keeping version 3: "
-                                  "RuntimeError: Expected a CPUGeneratorImplState of size 5056")]
+    assert [line for line in h.logs if line[0] != "info"] == [
+        ("warning", "checkpoint ckpt.pt not loaded, keeping version 3: "
+                    "RuntimeError: Expected a CPUGeneratorImplState of size 5056")]
 
 
 def test_a_checkpoint_of_another_configuration_is_not_swapped_in(harness, tmp_path):
