@@ -142,7 +142,7 @@ def _cli(*args: str) -> list[str]:
 
 #: the short commands the tests check, run all at once: each process spends most of its
 #: start-up importing, which two cores share better than a queue of them
-COMMANDS = {"list": ("topic", "list", "-t", "--spin-time", "2"),
+COMMANDS = {"list": ("topic", "list", "-t", "--spin-time", "6"),
             "echo": ("topic", "echo", "/furuta/joint_states", "--once"),
             "field": ("topic", "echo", "furuta/joint_states", "--once", "--field",
                       "header.stamp"),
